@@ -1,0 +1,9 @@
+"""Mission schema, loader and the bundled mission files.
+
+Exceptions: :class:`MissionError` (a ``ValueError``) for every problem with a mission file.
+"""
+
+from missions.loader import MissionError, bundled_missions, load_mission, mission_from_dict
+from missions.schema import Mission
+
+__all__ = ["Mission", "MissionError", "bundled_missions", "load_mission", "mission_from_dict"]

@@ -1,0 +1,384 @@
+"""The mission schema: typed, frozen, validated configuration for one search mission.
+
+A mission file is YAML with the sections below; every field has a default taken from the
+paper (Table 3 for learning, Section 4.4 and 5 for the world) or, where the paper is silent,
+from what worked here (docs/missions.md says which is which). Unknown keys are errors, so a
+typo never silently falls back to a default.
+
+Frames: positions are local ENU metres around the geodetic ``area.origin``; altitudes in the
+``area.altitude`` band are metres above the terrain under the vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+Probability = Annotated[float, Field(ge=0, le=1)]
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+
+
+class _Section(BaseModel):
+    """Base of every section: frozen, no unknown keys, no silent type coercion of strings."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+class GeodeticOrigin(_Section):
+    """WGS-84 point that local ENU (0, 0, 0) stands for."""
+
+    lat: Annotated[float, Field(ge=-90, le=90)] = 36.3725
+    """Latitude, degrees."""
+    lon: Annotated[float, Field(ge=-180, le=180)] = 127.3620
+    """Longitude, degrees."""
+    alt: float = 60.0
+    """Altitude of the origin above the WGS-84 ellipsoid, metres."""
+
+
+class Box(_Section):
+    """Axis-aligned search box in local ENU metres."""
+
+    east: Vec2 = (-50.0, 50.0)
+    """(min, max) east, metres."""
+    north: Vec2 = (-50.0, 50.0)
+    """(min, max) north, metres."""
+
+    @field_validator("east", "north")
+    @classmethod
+    def _ordered(cls, v: Vec2) -> Vec2:
+        if not v[0] < v[1]:
+            raise ValueError(f"expected (min, max) with min < max, got {list(v)}")
+        return v
+
+
+class AltitudeBand(_Section):
+    """Flight altitudes above the terrain, metres."""
+
+    min: NonNegFloat = 5.0
+    max: PositiveFloat = 40.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> AltitudeBand:
+        if not self.min < self.max:
+            raise ValueError(f"expected min < max, got min={self.min}, max={self.max}")
+        return self
+
+
+class Area(_Section):
+    """Where the swarm may fly: a box or a polygon around a geodetic origin."""
+
+    origin: GeodeticOrigin = GeodeticOrigin()
+    box: Box | None = Box()
+    """Axis-aligned search area; ignored when ``polygon`` is given."""
+    polygon: tuple[Vec2, ...] | None = None
+    """Vertices (east, north) of a simple polygon, metres; its bounding box is simulated."""
+    altitude: AltitudeBand = AltitudeBand()
+
+    @field_validator("polygon")
+    @classmethod
+    def _enough_vertices(cls, v: tuple[Vec2, ...] | None) -> tuple[Vec2, ...] | None:
+        if v is not None and len(v) < 3:
+            raise ValueError(f"a polygon needs at least 3 vertices, got {len(v)}")
+        return v
+
+    @property
+    def bounds(self) -> tuple[Vec2, Vec2]:
+        """((east_min, east_max), (north_min, north_max)) of the area."""
+        if self.polygon is not None:
+            es = [p[0] for p in self.polygon]
+            ns = [p[1] for p in self.polygon]
+            return (min(es), max(es)), (min(ns), max(ns))
+        box = self.box if self.box is not None else Box()
+        return box.east, box.north
+
+    @property
+    def surface(self) -> float:
+        """Horizontal surface of the area, square metres (shoelace formula for a polygon)."""
+        if self.polygon is None:
+            (e0, e1), (n0, n1) = self.bounds
+            return (e1 - e0) * (n1 - n0)
+        pts = self.polygon
+        twice = sum(xa * yb - xb * ya for (xa, ya), (xb, yb) in zip(pts, pts[1:] + pts[:1]))
+        return abs(twice) / 2
+
+    def contains(self, east: float, north: float) -> bool:
+        """True when (east, north) lies in the area (even-odd rule for a polygon)."""
+        (e0, e1), (n0, n1) = self.bounds
+        if not (e0 <= east <= e1 and n0 <= north <= n1):
+            return False
+        if self.polygon is None:
+            return True
+        inside = False
+        pts = self.polygon
+        for (xa, ya), (xb, yb) in zip(pts, pts[1:] + pts[:1], strict=True):
+            if (ya > north) != (yb > north):
+                x_cross = xa + (north - ya) * (xb - xa) / (yb - ya)
+                if east < x_cross:
+                    inside = not inside
+        return inside
+
+
+class Swarm(_Section):
+    """The UAVs and how they start (Section 4.4.1: spread evenly, away from the source)."""
+
+    n_uavs: Annotated[int, Field(ge=1, le=1024)] = 3
+    spacing: PositiveFloat = 8.0
+    """Minimum distance between start positions, metres."""
+    min_source_distance: NonNegFloat = 30.0
+    """UAVs start at least this far (horizontally) from the gas source, metres."""
+    start_altitude: NonNegFloat = 12.0
+    """Start altitude above terrain, metres (inside the altitude band)."""
+    uav_radius: PositiveFloat = 0.5
+    """size_uav of Algorithms 1 and 2: a collision is a clearance below this, metres."""
+
+
+class Terrain(_Section):
+    """Smooth height field from 2D Gaussians (the paper's Fig. 3, after PythonRobotics)."""
+
+    n_hills: Annotated[int, Field(ge=0, le=200)] = 6
+    max_height: NonNegFloat = 8.0
+    """Peak height of the tallest hill, metres."""
+    hill_sigma: Vec2 = (8.0, 20.0)
+    """(min, max) standard deviation of a hill, metres."""
+
+
+class Obstacles(_Section):
+    """Tall towers that cannot be overflown: vertical cylinders."""
+
+    count: Annotated[int, Field(ge=0, le=500)] = 8
+    radius: PositiveFloat = 1.0
+    """Tower radius, metres."""
+    source_clearance: NonNegFloat = 6.0
+    """No tower closer than this to the gas source, metres."""
+    start_clearance: NonNegFloat = 4.0
+    """No tower closer than this to a UAV's start position, metres."""
+
+
+class Source(_Section):
+    """A gas source: fixed position, or drawn inside the area with every map."""
+
+    position: Vec2 | None = None
+    """(east, north) metres; None draws a new one with every map."""
+    height: NonNegFloat = 12.0
+    """Height above terrain of the leak, metres."""
+    strength: PositiveFloat = 1.0
+    """Emission strength (concentration units at the source for the isotropic model)."""
+
+
+class Plume(_Section):
+    """Gas concentration model."""
+
+    model: Literal["isotropic", "gaussian"] = "isotropic"
+    """isotropic: c = Q exp(-d / L) (stronger closer, the paper's model); gaussian: a
+    Gaussian plume advected by wind."""
+    length_scale: PositiveFloat = 15.0
+    """L of the isotropic model, metres."""
+    wind: Vec2 = (2.0, 0.0)
+    """Wind (east, north), m/s, for the gaussian model."""
+    sigma_growth: Vec2 = (0.25, 0.15)
+    """(horizontal, vertical) plume spread per metre downwind, gaussian model."""
+    sigma_initial: PositiveFloat = 2.0
+    """Plume spread at the source, metres, gaussian model."""
+    upwind_decay: PositiveFloat = 4.0
+    """e-folding distance upwind of the source, metres, gaussian model."""
+
+
+class World(_Section):
+    """The simulated world: terrain, towers, gas."""
+
+    terrain: Terrain = Terrain()
+    obstacles: Obstacles = Obstacles()
+    sources: tuple[Source, ...] = (Source(),)
+    plume: Plume = Plume()
+    map_change_period: Annotated[int, Field(ge=1)] = 20
+    """Episodes between map changes (terrain, towers, random source positions)."""
+
+    @field_validator("sources")
+    @classmethod
+    def _at_least_one(cls, v: tuple[Source, ...]) -> tuple[Source, ...]:
+        if len(v) < 1:
+            raise ValueError("at least one gas source is needed")
+        return v
+
+
+class Sensors(_Section):
+    """Gas sensors on the body (Fig. 4) and the ranging sensor."""
+
+    layout: Literal["edges12", "faces6", "corners8", "custom"] = "edges12"
+    """edges12: the 12 cube-edge directions of Fig. 4 (12 sensors + 4 = the paper's 16 state
+    values); faces6; corners8; custom: ``offsets``."""
+    offsets: tuple[Vec3, ...] | None = None
+    """Sensor offsets (east, north, up) from the body centre, metres, for layout custom."""
+    body_radius: PositiveFloat = 0.5
+    """Distance of each sensor from the body centre, metres."""
+    noise_variance: NonNegFloat = 0.0
+    """Variance of the zero-mean Gaussian noise on each reading (Section 5.3 sweeps 0-0.6),
+    in the units named by ``noise_units``."""
+    noise_units: Literal["body_spread", "absolute"] = "body_spread"
+    """body_spread: noise standard deviation in units of the spread of true readings across
+    the body at ``noise_reference_distance`` from the source (so 0-0.6 is a meaningful
+    sweep); absolute: in concentration units."""
+    noise_reference_distance: PositiveFloat = 30.0
+    """Distance from the source at which ``body_spread`` is measured, metres."""
+    ranging_range: PositiveFloat = 15.0
+    """Range of the ranging sensor (LiDAR/radar), metres; the extended state's proximity
+    feature is 0 beyond it."""
+
+    @model_validator(mode="after")
+    def _custom_has_offsets(self) -> Sensors:
+        if self.layout == "custom":
+            if self.offsets is None or len(self.offsets) < 4:
+                raise ValueError("layout custom needs at least 4 'offsets'")
+        elif self.offsets is not None:
+            raise ValueError(f"'offsets' is only read with layout custom, not {self.layout}")
+        return self
+
+
+class Episode(_Section):
+    """Episode timing and success."""
+
+    max_steps: Annotated[int, Field(ge=1)] = 100
+    """Decision steps per episode."""
+    decision_period: PositiveFloat = 1.0
+    """Seconds between decisions."""
+    speed: PositiveFloat = 2.0
+    """Commanded speed of a move action, m/s."""
+    physics_rate: PositiveFloat = 10.0
+    """Physics steps per second of the point-mass simulation."""
+    success_threshold: PositiveFloat = 3.0
+    """th_succ: a UAV within this 3D distance of the source has arrived, metres."""
+    arrival_concentration: PositiveFloat | Literal["auto"] = "auto"
+    """On-board arrival test: mean sensed concentration at or above this declares arrival;
+    auto = the plume model's median concentration at 0.8 th_succ from the source."""
+    end_on_collision: bool = True
+    """A UAV that collides is out for the rest of the episode (crashed)."""
+
+
+class Learning(_Section):
+    """PPO settings; defaults are the paper's Table 3."""
+
+    state: Literal["paper", "extended"] = "paper"
+    """paper: Algorithm 1 (n_sensors + 4 values); extended: + proximity of the nearest
+    object and a gas-level feature."""
+    actor_hidden: tuple[int, ...] = (256, 256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256, 256)
+    learning_rate: PositiveFloat = 3e-4
+    horizon: Annotated[int, Field(ge=1)] = 20
+    minibatch_size: Annotated[int, Field(ge=1)] = 5
+    epochs: Annotated[int, Field(ge=1)] = 4
+    gamma: Probability = 0.99
+    gae_lambda: Probability = 0.95
+    clip_coef: PositiveFloat = 0.2
+    vf_coef: NonNegFloat = 0.5
+    ent_coef: NonNegFloat = 0.0
+    """Entropy bonus; the paper uses none."""
+    max_grad_norm: PositiveFloat | None = 0.5
+    """Per-agent gradient-norm clip (CleanRL's default); null disables it."""
+    normalize_advantages: bool = False
+    """Per-minibatch advantage normalization; off, since a minibatch is 5 samples."""
+    reward_clip: PositiveFloat = 0.1
+    """val_clip of Algorithm 2: a shaping reward is pushed to at least this magnitude."""
+    collision_reward: float = -2.0
+    arrival_reward: float = 1.0
+    torch_threads: Annotated[int, Field(ge=1)] = 1
+    """torch intra-op threads; 1 by default (two collapse when the other core is busy)."""
+
+    @field_validator("actor_hidden", "critic_hidden")
+    @classmethod
+    def _widths(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if not v or any(w < 1 for w in v):
+            raise ValueError(f"expected one or more positive layer widths, got {list(v)}")
+        return v
+
+
+class Federation(_Section):
+    """Federated averaging and the lossy channel (Sections 4.2, 5.4-5.6)."""
+
+    round_period: Annotated[int, Field(ge=1)] = 1
+    """Episodes between aggregation rounds."""
+    participation_ratio: Annotated[float, Field(gt=0, le=1)] = 1.0
+    upload_loss: Probability = 0.0
+    """Probability that one upload over one path is lost."""
+    download_loss: Probability = 0.0
+    """Probability that the global model's download to one UAV is lost."""
+    send_paths: Annotated[int, Field(ge=1, le=8)] = 1
+    """Independent paths each upload is sent over (duplicates removed at the server)."""
+    strategy: Literal["fedavg", "median", "trimmed_mean"] = "fedavg"
+    trim_ratio: Annotated[float, Field(ge=0, lt=0.5)] = 0.1
+    """Share trimmed from each end, trimmed_mean."""
+
+
+class Safety(_Section):
+    """Limits between the policy and the autopilot."""
+
+    max_speed: PositiveFloat = 5.0
+    """m/s."""
+    max_accel: PositiveFloat = 3.0
+    """m/s², point-mass model."""
+    geofence_margin: NonNegFloat = 2.0
+    """Metres inside the area edge where setpoints are clipped."""
+    min_separation: NonNegFloat = 2.0
+    """Centre-to-centre distance the separation rule keeps between UAVs, metres."""
+    separation_rule: bool = False
+    """When on, a move that would bring a UAV within min_separation of another is replaced
+    by the nearest safe move (or stay)."""
+
+
+class Mission(_Section):
+    """One search mission."""
+
+    name: Annotated[str, Field(min_length=1)] = "mission"
+    description: str = ""
+    area: Area = Area()
+    swarm: Swarm = Swarm()
+    world: World = World()
+    sensors: Sensors = Sensors()
+    episode: Episode = Episode()
+    learning: Learning = Learning()
+    federation: Federation = Federation()
+    safety: Safety = Safety()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Mission:
+        (e0, e1), (n0, n1) = self.area.bounds
+        band = self.area.altitude
+        if not band.min <= self.swarm.start_altitude <= band.max:
+            raise ValueError(
+                f"swarm.start_altitude: {self.swarm.start_altitude} is outside the altitude "
+                f"band [{band.min}, {band.max}]"
+            )
+        for i, src in enumerate(self.world.sources):
+            if not band.min <= src.height <= band.max:
+                raise ValueError(
+                    f"world.sources.{i}.height: {src.height} is outside the altitude band "
+                    f"[{band.min}, {band.max}]: no UAV could reach it"
+                )
+            if src.position is not None and not self.area.contains(*src.position):
+                raise ValueError(
+                    f"world.sources.{i}.position: {list(src.position)} is outside the search "
+                    f"area (east {e0}..{e1}, north {n0}..{n1})"
+                )
+        self._check_swarm_fits()
+        if self.episode.speed > self.safety.max_speed:
+            raise ValueError(
+                f"episode.speed: {self.episode.speed} exceeds safety.max_speed "
+                f"{self.safety.max_speed}"
+            )
+        return self
+
+    def _check_swarm_fits(self) -> None:
+        """More UAVs than the area holds at the spacing, outside the source's keep-out."""
+        usable = self.area.surface - math.pi * self.swarm.min_source_distance**2
+        per_uav = self.swarm.spacing**2
+        capacity = max(0, int(usable / per_uav))
+        if self.swarm.n_uavs > capacity:
+            raise ValueError(
+                f"swarm.n_uavs: {self.swarm.n_uavs} UAVs do not fit: the area outside "
+                f"min_source_distance {self.swarm.min_source_distance} m holds about "
+                f"{capacity} UAVs at spacing {self.swarm.spacing} m"
+            )
