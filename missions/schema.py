@@ -24,9 +24,13 @@ Vec3 = tuple[float, float, float]
 
 
 class _Section(BaseModel):
-    """Base of every section: frozen, no unknown keys, no silent type coercion of strings."""
+    """Base of every section: frozen, no unknown keys, no silent type coercion of strings.
 
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+    NaN and infinity are refused: no field has a meaning for them, and a NaN passes every
+    range check (all comparisons with it are false).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class GeodeticOrigin(_Section):
@@ -86,6 +90,13 @@ class Area(_Section):
             raise ValueError(f"a polygon needs at least 3 vertices, got {len(v)}")
         return v
 
+    @model_validator(mode="after")
+    def _has_shape(self) -> Area:
+        # Without this, box: null and no polygon would silently fall back to the default box.
+        if self.box is None and self.polygon is None:
+            raise ValueError("box: the area needs a box or a polygon, got neither")
+        return self
+
     @property
     def bounds(self) -> tuple[Vec2, Vec2]:
         """((east_min, east_max), (north_min, north_max)) of the area."""
@@ -103,7 +114,9 @@ class Area(_Section):
             (e0, e1), (n0, n1) = self.bounds
             return (e1 - e0) * (n1 - n0)
         pts = self.polygon
-        twice = sum(xa * yb - xb * ya for (xa, ya), (xb, yb) in zip(pts, pts[1:] + pts[:1]))
+        twice = sum(
+            xa * yb - xb * ya for (xa, ya), (xb, yb) in zip(pts, pts[1:] + pts[:1], strict=True)
+        )
         return abs(twice) / 2
 
     def contains(self, east: float, north: float) -> bool:
@@ -146,6 +159,13 @@ class Terrain(_Section):
     hill_sigma: Vec2 = (8.0, 20.0)
     """(min, max) standard deviation of a hill, metres."""
 
+    @field_validator("hill_sigma")
+    @classmethod
+    def _sigma_range(cls, v: Vec2) -> Vec2:
+        if not 0 < v[0] <= v[1]:
+            raise ValueError(f"expected (min, max) with 0 < min <= max, got {list(v)}")
+        return v
+
 
 class Obstacles(_Section):
     """Tall towers that cannot be overflown: vertical cylinders."""
@@ -180,12 +200,22 @@ class Plume(_Section):
     """L of the isotropic model, metres."""
     wind: Vec2 = (2.0, 0.0)
     """Wind (east, north), m/s, for the gaussian model."""
-    sigma_growth: Vec2 = (0.25, 0.15)
+    sigma_growth: tuple[NonNegFloat, NonNegFloat] = (0.25, 0.15)
     """(horizontal, vertical) plume spread per metre downwind, gaussian model."""
     sigma_initial: PositiveFloat = 2.0
     """Plume spread at the source, metres, gaussian model."""
     upwind_decay: PositiveFloat = 4.0
     """e-folding distance upwind of the source, metres, gaussian model."""
+
+    @model_validator(mode="after")
+    def _wind_for_gaussian(self) -> Plume:
+        # The gaussian plume lies along the wind; with no wind it has no direction and its
+        # concentration blows up (sim_vehicle.plume refuses below the same 1e-6 m/s).
+        if self.model == "gaussian" and math.hypot(*self.wind) < 1e-6:
+            raise ValueError(
+                f"wind: the gaussian model needs a non-zero wind, got {list(self.wind)}"
+            )
+        return self
 
 
 class World(_Section):
@@ -233,9 +263,13 @@ class Sensors(_Section):
     def _custom_has_offsets(self) -> Sensors:
         if self.layout == "custom":
             if self.offsets is None or len(self.offsets) < 4:
-                raise ValueError("layout custom needs at least 4 'offsets'")
+                given = "none" if self.offsets is None else str(len(self.offsets))
+                raise ValueError(
+                    f"offsets: layout custom needs at least 4 sensor offsets "
+                    f"[east, north, up], got {given}"
+                )
         elif self.offsets is not None:
-            raise ValueError(f"'offsets' is only read with layout custom, not {self.layout}")
+            raise ValueError(f"offsets: only read with layout custom, but layout is {self.layout}")
         return self
 
 
@@ -294,6 +328,16 @@ class Learning(_Section):
         if not v or any(w < 1 for w in v):
             raise ValueError(f"expected one or more positive layer widths, got {list(v)}")
         return v
+
+    @model_validator(mode="after")
+    def _minibatch_fits(self) -> Learning:
+        # A minibatch is drawn from one horizon's samples; a bigger one cannot be filled.
+        if self.minibatch_size > self.horizon:
+            raise ValueError(
+                f"minibatch_size: {self.minibatch_size} exceeds horizon {self.horizon}: a "
+                f"minibatch is drawn from the samples of one horizon"
+            )
+        return self
 
 
 class Federation(_Section):

@@ -1,0 +1,181 @@
+"""Agent-steps per second of the batched PPO trainer against the per-agent loop.
+
+Both run the learner's whole work per environment step at the paper's Table 3 settings
+(actor and critic 16-256-256-256, horizon 20, minibatch 5, 4 epochs, Adam 3e-4): one policy
+decision for every agent, and every horizon the PPO update. Observations and rewards are
+synthetic, so the numbers are the learner's alone (``--with-env`` adds the real simulator
+of the paper mission to both sides). Each row is measured side by side in one run.
+
+With minibatch 5, every environment step costs almost one optimizer step over all 279k
+weights of every agent, so the trainer is bound by memory traffic: the script measures
+this machine's copy bandwidth and prints the bound that follows from the bytes one
+optimizer step must move.
+
+    python bench/train_throughput.py [--agents 1 4 16 64] [--updates 3] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from companion.policy import ActorCritic
+from companion.ppo import PPO, PPOConfig, RolloutBuffer
+from companion.ppo_reference import PerAgentLoop
+
+OBS_DIM, N_ACTIONS, HIDDEN = 16, 27, (256, 256, 256)
+# Bytes one optimizer step moves per weight: forward reads it (4); backward reads it and
+# writes its gradient (8); the per-model clip reads the gradient (4); fused Adam reads the
+# weight, gradient and both moments and writes the weight and moments (28).
+BYTES_PER_WEIGHT_STEP = 44
+
+
+def copy_bandwidth(n_bytes: int = 256 * 2**20, repeats: int = 5) -> float:
+    """Bytes per second moved by a large memcpy (read + write counted)."""
+    src = torch.ones(n_bytes // 4)
+    dst = torch.empty_like(src)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        dst.copy_(src)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n_bytes / best
+
+
+def run(
+    act: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    values: Callable[[np.ndarray], np.ndarray],
+    update: Callable[..., object],
+    n: int,
+    cfg: PPOConfig,
+    horizon: int,
+    updates: int,
+    env_step: Callable[[np.ndarray], None] | None,
+) -> float:
+    """Agent-steps per second over ``updates`` horizons (after one warm-up horizon)."""
+    rng = np.random.default_rng(0)
+    buf = RolloutBuffer(horizon, n, OBS_DIM)
+    valid = np.ones(n, dtype=bool)
+    steps, t0 = 0, 0.0
+    for u in range(updates + 1):
+        if u == 1:
+            steps, t0 = 0, time.perf_counter()
+        buf.reset()
+        for _ in range(horizon):
+            obs = rng.standard_normal((n, OBS_DIM)).astype(np.float32)
+            a, lp, v = act(obs)
+            if env_step is not None:
+                env_step(a)
+            buf.add(obs, a, lp, v, rng.standard_normal(n), rng.random(n) < 0.02, valid)
+            steps += n
+        update(buf.batch(values(obs), cfg))
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--agents", type=int, nargs="+", default=[1, 4, 16, 64])
+    p.add_argument("--updates", type=int, default=3, help="horizons timed per row")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--with-env", action="store_true", help="step the real simulator too")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = PPOConfig()
+    horizon = 20
+    bandwidth = copy_bandwidth()
+    rows = []
+    for n in args.agents:
+        batched = ActorCritic(n, OBS_DIM, N_ACTIONS, HIDDEN, HIDDEN, seed=0)
+        loop = PerAgentLoop.copy_of(batched, cfg)
+        learner = PPO(batched, cfg)
+        gen = torch.Generator().manual_seed(0)
+        env_b = _env(n) if args.with_env else None
+        env_l = _env(n) if args.with_env else None
+        rate_b = run(
+            functools.partial(batched.act, generator=gen),
+            batched.values,
+            learner.update,
+            n,
+            cfg,
+            horizon,
+            args.updates,
+            env_b,
+        )
+        rate_l = run(
+            functools.partial(loop.act, generator=gen),
+            loop.values,
+            loop.update,
+            n,
+            cfg,
+            horizon,
+            args.updates,
+            env_l,
+        )
+        weights = batched.n_parameters_per_agent() * n
+        steps_per_opt = n * cfg.minibatch_size / cfg.epochs
+        bound = bandwidth / (BYTES_PER_WEIGHT_STEP * weights) * steps_per_opt
+        rows.append(
+            {
+                "agents": n,
+                "batched": round(rate_b, 1),
+                "loop": round(rate_l, 1),
+                "ratio": round(rate_b / rate_l, 2),
+                "memory_bound": round(bound, 1),
+                "batched_of_bound": round(rate_b / bound, 3),
+            }
+        )
+        if not args.json:
+            r = rows[-1]
+            print(
+                f"{n:>4} agents: batched {r['batched']:>8.1f}  loop {r['loop']:>8.1f}  "
+                f"ratio {r['ratio']:>5.2f}x  memory bound {r['memory_bound']:>8.1f}  "
+                f"({r['batched_of_bound']:.0%} of it)",
+                flush=True,
+            )
+    result = {
+        "unit": "agent-steps/s",
+        "threads": args.threads,
+        "with_env": args.with_env,
+        "copy_bandwidth_gb_s": round(bandwidth / 1e9, 2),
+        "bytes_per_weight_per_optimizer_step": BYTES_PER_WEIGHT_STEP,
+        "rows": rows,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"bound: {BYTES_PER_WEIGHT_STEP} B per weight per optimizer step at the measured "
+            f"copy bandwidth {bandwidth / 1e9:.1f} GB/s"
+        )
+    return 0
+
+
+def _env(n: int) -> Callable[[np.ndarray], None]:
+    from companion.actions import velocity_setpoints
+    from missions import load_mission
+    from sim_vehicle import Swarm
+
+    mission = load_mission("paper_gas_search")
+    swarm = Swarm(mission, np.random.default_rng(0), n_agents=n)
+    swarm.reset()
+    state = {"t": 0}
+
+    def step(actions: np.ndarray) -> None:
+        swarm.step(velocity_setpoints(actions, mission.episode.speed))
+        state["t"] += 1
+        if state["t"] % mission.episode.max_steps == 0:
+            swarm.reset()
+
+    return step
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,245 @@
+"""``companion``: offline training, evaluation, plots and the demo.
+
+Every command prints a one-line error (``companion: error: ...``) and exits 2 on bad input
+such as a broken mission file or a checkpoint that is not ours; never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from companion.evaluate import (
+    EvalResult,
+    PolicyFn,
+    evaluate,
+    gradient_policy,
+    model_policy,
+    random_policy,
+)
+from companion.plots import plot_final_positions, plot_scores
+from companion.policy import ActorCritic
+from companion.train import make_policy, train
+from companion.weights import CheckpointError, load_checkpoint
+from missions import Mission, MissionError, load_mission
+
+DEFAULT_MISSION = "paper_gas_search"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (MissionError, CheckpointError, ValueError, OSError) as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("companion: interrupted", file=sys.stderr)
+        return 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion", description=__doc__)
+    sub = p.add_subparsers(required=True, metavar="COMMAND")
+
+    t = sub.add_parser("train", help="offline training against the bundled simulator")
+    t.add_argument("--mission", default=DEFAULT_MISSION, help="mission file or bundled name")
+    t.add_argument("--agents", type=int, default=None, help="UAVs (default: the mission's)")
+    t.add_argument("--episodes", type=int, default=300)
+    t.add_argument("--mode", choices=("frl", "central", "independent"), default="frl")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument(
+        "--state",
+        choices=("paper", "extended"),
+        default=None,
+        help="override the mission's learning.state",
+    )
+    t.add_argument("--separation", action="store_true", help="turn the separation rule on")
+    t.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
+    t.add_argument("--out", type=Path, required=True, help="output folder")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("evaluate", help="evaluate on unseen maps")
+    e.add_argument("--mission", default=DEFAULT_MISSION)
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--model", type=Path, help="checkpoint (model.safetensors)")
+    src.add_argument("--policy", choices=("gradient", "random"), help="a baseline policy")
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--agents", type=int, default=None)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--sample", action="store_true", help="sample actions (default: greedy)")
+    e.add_argument("--arrival", choices=("onboard", "truth"), default="onboard")
+    e.add_argument("--separation", action="store_true")
+    e.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    e.set_defaults(func=_cmd_evaluate)
+
+    pl = sub.add_parser("plot", help="score curves (Fig. 5) and final positions (Fig. 6)")
+    pl.add_argument("runs", nargs="+", type=Path, help="episodes.csv files or run folders")
+    pl.add_argument("--out", type=Path, required=True, help="output folder for PNGs")
+    pl.set_defaults(func=_cmd_plot)
+
+    d = sub.add_parser("demo", help="train FRL on the default mission, evaluate, plot")
+    d.add_argument("--mission", default=DEFAULT_MISSION)
+    d.add_argument("--episodes", type=int, default=600)
+    d.add_argument("--eval-episodes", type=int, default=50)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", type=Path, default=Path("runs/demo"))
+    d.set_defaults(func=_cmd_demo)
+    return p
+
+
+def _mission(args: argparse.Namespace, state: str | None = None) -> Mission:
+    overrides: dict[str, object] = {}
+    if state is not None:
+        overrides["learning.state"] = state
+    if getattr(args, "separation", False):
+        overrides["safety.separation_rule"] = True
+    if getattr(args, "threads", None) is not None:
+        overrides["learning.torch_threads"] = args.threads
+    return load_mission(args.mission, overrides)
+
+
+def _positive(name: str, value: int | None) -> None:
+    if value is not None and value < 1:
+        raise ValueError(f"--{name} must be at least 1, got {value}")
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    _positive("episodes", args.episodes)
+    _positive("agents", args.agents)
+    mission = _mission(args, args.state)
+    result = train(
+        mission,
+        mode=args.mode,
+        n_agents=args.agents,
+        episodes=args.episodes,
+        seed=args.seed,
+        out_dir=args.out,
+        progress=not args.no_progress,
+    )
+    print(
+        f"trained {args.mode} on {mission.name}: {result.env_steps} agent-steps in "
+        f"{result.wall_time_s:.1f} s, final average score {result.final_score_avg100:.2f}"
+    )
+    print(f"episodes: {result.csv_path}\nmodel:    {result.model_path}")
+    return 0
+
+
+def _load_model(path: Path, mission: Mission) -> tuple[ActorCritic, Mission]:
+    weights, meta = load_checkpoint(path)
+    learning = mission.learning.model_copy(
+        update={
+            "state": meta.get("state", "paper"),
+            "actor_hidden": tuple(json.loads(meta["actor_hidden"])),
+            "critic_hidden": tuple(json.loads(meta["critic_hidden"])),
+        }
+    )
+    mission = mission.model_copy(update={"learning": learning})
+    policy = make_policy(mission, 1, int(meta["obs_dim"]), seed=0)
+    try:
+        policy.set_weights(0, weights)
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
+    return policy, mission
+
+
+def _decider(args: argparse.Namespace, mission: Mission) -> tuple[PolicyFn, Mission, str]:
+    if args.model is not None:
+        policy, mission = _load_model(args.model, mission)
+        label = f"model {args.model} ({'sampled' if args.sample else 'greedy'})"
+        return model_policy(policy, greedy=not args.sample, seed=args.seed), mission, label
+    if args.policy == "gradient":
+        return gradient_policy(), mission, "gradient following"
+    return random_policy(args.seed), mission, "random"
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    _positive("episodes", args.episodes)
+    _positive("agents", args.agents)
+    torch.set_num_threads(1)
+    mission = _mission(args)
+    decide, mission, label = _decider(args, mission)
+    result = evaluate(
+        mission,
+        decide,
+        episodes=args.episodes,
+        seed=args.seed,
+        arrival=args.arrival,
+        n_agents=args.agents,
+    )
+    summary = {"policy": label, "mission": mission.name, **result.summary}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def _print_summary(summary: dict[str, object]) -> None:
+    for key, value in summary.items():
+        if isinstance(value, float):
+            value = f"{value:.3f}"
+        print(f"{key:>26}: {value}")
+
+
+def _csv_of(path: Path) -> Path:
+    return path / "episodes.csv" if path.is_dir() else path
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = [(_csv_of(p).parent.name, _csv_of(p)) for p in args.runs]
+    for _, csv_path in runs:
+        if not csv_path.is_file():
+            raise ValueError(f"{csv_path}: no such episodes.csv")
+    scores = plot_scores(runs, args.out / "scores.png")
+    positions = plot_final_positions(runs[0][1], args.out / "final_positions.png")
+    print(f"plots: {scores}\n       {positions}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    _positive("episodes", args.episodes)
+    mission = load_mission(args.mission)
+    out: Path = args.out
+    print(f"1/3 federated training on {mission.name} ({mission.swarm.n_uavs} UAVs)")
+    result = train(mission, mode="frl", episodes=args.episodes, seed=args.seed, out_dir=out)
+    print(
+        f"    {result.env_steps} agent-steps in {result.wall_time_s:.0f} s -> {result.model_path}"
+    )
+    print(f"2/3 evaluation on {args.eval_episodes} unseen maps (greedy, on-board arrival test)")
+    policy, mission = _load_model(result.model_path, mission)
+    rows: list[tuple[str, EvalResult]] = []
+    for label, decide in (
+        ("FRL model", model_policy(policy)),
+        ("gradient", gradient_policy()),
+        ("random", random_policy(args.seed)),
+    ):
+        rows.append((label, evaluate(mission, decide, episodes=args.eval_episodes, seed=args.seed)))
+    header = ("policy", "success", "collided", "arrival test", "median steps")
+    print("    {:<10} {:>8} {:>9} {:>13} {:>13}".format(*header))
+    for label, r in rows:
+        s = r.summary
+        med = s["median_steps_to_source"]
+        print(
+            f"    {label:<10} {s['success_rate']:>8.1%} {s['collision_rate']:>9.1%} "
+            f"{s['arrival_test_rate']:>13.1%} {med if med is not None else '-':>13}"
+        )
+    summary = {label: r.summary for label, r in rows}
+    (out / "evaluation.json").write_text(json.dumps(summary, indent=2))
+    print("3/3 plots")
+    scores = plot_scores([("FRL", result.csv_path)], out / "scores.png")
+    positions = plot_final_positions(result.csv_path, out / "final_positions.png")
+    print(f"    {scores}\n    {positions}\n    {out / 'evaluation.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,156 @@
+"""Evaluation on maps never seen in training: a trained model against the baselines.
+
+Every episode draws a new map from a seed stream disjoint from training's. UAVs fly "as
+flown": arrival is declared by the on-board concentration test (not ground truth), and a
+UAV succeeds when it is within the success threshold of the source at the episode's end and
+did not crash. The baselines fly through the same :class:`~companion.flight.Flight`:
+``gradient`` moves along the sensed gradient (and holds when the on-board test says it
+arrived), ``random`` picks uniformly among the 27 actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from companion.actions import N_ACTIONS, best_direction
+from companion.flight import ArrivalTest, Flight
+from companion.perception import sensed_gradient
+from companion.policy import ActorCritic
+from missions import Mission
+from sim_vehicle import Swarm
+
+PolicyFn = Callable[[np.ndarray, Flight], np.ndarray]
+"""(state (n, d), flight) -> actions (n,)."""
+
+# Evaluation maps come from this branch of the seed tree; training uses SeedSequence(seed).
+_EVAL_STREAM = 0x5EE
+
+
+def model_policy(policy: ActorCritic, greedy: bool = True, seed: int = 0) -> PolicyFn:
+    """A trained model as a policy (greedy = argmax; else sampled from its distribution)."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def decide(obs: np.ndarray, flight: Flight) -> np.ndarray:
+        return policy.act(obs, gen, greedy=greedy)[0]
+
+    return decide
+
+
+def gradient_policy() -> PolicyFn:
+    """Baseline: the move best aligned with the sensed gas gradient."""
+
+    def decide(obs: np.ndarray, flight: Flight) -> np.ndarray:
+        return best_direction(sensed_gradient(flight.readings.gas, flight.cfg))
+
+    return decide
+
+
+def random_policy(seed: int = 0) -> PolicyFn:
+    """Baseline: uniform over the 27 actions."""
+    rng = np.random.default_rng(seed)
+
+    def decide(obs: np.ndarray, flight: Flight) -> np.ndarray:
+        return np.asarray(rng.integers(0, N_ACTIONS, size=obs.shape[0]))
+
+    return decide
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Per-UAV outcomes over all episodes, each (episodes * n,), and the summary."""
+
+    success: np.ndarray
+    collided: np.ndarray
+    steps_to_source: np.ndarray
+    declared: np.ndarray
+    declared_true: np.ndarray
+    episode_collision: np.ndarray
+    summary: dict[str, Any]
+
+
+def fresh_maps(mission: Mission) -> Mission:
+    """The mission with a new map every episode."""
+    world = mission.world.model_copy(update={"map_change_period": 1})
+    return mission.model_copy(update={"world": world})
+
+
+def evaluate(
+    mission: Mission,
+    decide: PolicyFn,
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    arrival: ArrivalTest = "onboard",
+    n_agents: int | None = None,
+) -> EvalResult:
+    """Fly ``episodes`` episodes on unseen maps and summarize."""
+    mission = fresh_maps(mission)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, _EVAL_STREAM]))
+    swarm = Swarm(mission, rng, n_agents=n_agents)
+    flight = Flight(mission, swarm, arrival=arrival)
+    rows: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("success", "collided", "steps", "declared", "declared_true")
+    }
+    episode_collision = []
+    for _ in range(episodes):
+        obs = flight.start()
+        over = False
+        while not over:
+            out = flight.step(decide(obs, flight))
+            obs, over = out.obs, out.episode_over
+        rows["success"].append(flight.success())
+        rows["collided"].append(flight.collisions > 0)
+        rows["steps"].append(flight.reached_step.copy())
+        rows["declared"].append(flight.declared.copy())
+        rows["declared_true"].append(flight.declared_true.copy())
+        episode_collision.append(bool((flight.collisions > 0).any()))
+    success = np.concatenate(rows["success"])
+    collided = np.concatenate(rows["collided"])
+    steps = np.concatenate(rows["steps"])
+    declared = np.concatenate(rows["declared"])
+    declared_true = np.concatenate(rows["declared_true"])
+    ep_coll = np.asarray(episode_collision)
+    return EvalResult(
+        success=success,
+        collided=collided,
+        steps_to_source=steps,
+        declared=declared,
+        declared_true=declared_true,
+        episode_collision=ep_coll,
+        summary=summarize(success, collided, steps, declared, declared_true, ep_coll),
+    )
+
+
+def summarize(
+    success: np.ndarray,
+    collided: np.ndarray,
+    steps: np.ndarray,
+    declared: np.ndarray,
+    declared_true: np.ndarray,
+    episode_collision: np.ndarray,
+) -> dict[str, Any]:
+    """The JSON summary: rates, and distributions as quantiles."""
+    reached = steps[steps >= 0]
+    quantiles = (0.1, 0.25, 0.5, 0.75, 0.9)
+    return {
+        "uavs": int(success.size),
+        "episodes": int(episode_collision.size),
+        "success_rate": float(success.mean()),
+        "collision_rate": float(collided.mean()),
+        "collision_episode_rate": float(episode_collision.mean()),
+        "median_steps_to_source": float(np.median(reached)) if reached.size else None,
+        "steps_to_source_quantiles": (
+            {str(q): float(np.quantile(reached, q)) for q in quantiles} if reached.size else {}
+        ),
+        "reached_rate": float((steps >= 0).mean()),
+        "arrival_test_rate": float(declared.mean()),
+        # Of the UAVs the on-board test declared arrived, the share truly within th_succ then;
+        # and overall, how often the on-board test and the true-distance test agree at the end.
+        "arrival_test_precision": float(declared_true[declared].mean()) if declared.any() else None,
+        "arrival_agreement": float((declared == success).mean()),
+    }

@@ -1,0 +1,162 @@
+"""One simulated swarm flight, step by step: perception, arrival, safety, the simulator.
+
+Shared by the offline trainer and the evaluator so that both fly exactly the same way. The
+policy is outside: :meth:`Flight.step` takes the policy's actions for every UAV.
+
+Arrival decides when a UAV stops searching and holds: ``truth`` uses the simulator's true
+distance to the source (training, as the paper's reward does), ``onboard`` the on-board
+concentration test that a live flight can use (evaluation "as flown").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from companion.actions import STAY, velocity_setpoints
+from companion.perception import PerceptionConfig, build_state, onboard_arrived, reward
+from companion.safety import separation_filter
+from missions import Mission
+from sim_vehicle import Readings, Swarm, sensor_offsets
+
+ArrivalTest = Literal["truth", "onboard"]
+
+
+def perception_config(mission: Mission, arrival_concentration: float) -> PerceptionConfig:
+    """The perception settings a mission implies."""
+    return PerceptionConfig(
+        sensor_offsets=sensor_offsets(mission.sensors),
+        uav_radius=mission.swarm.uav_radius,
+        state=mission.learning.state,
+        ranging_range=mission.sensors.ranging_range,
+        arrival_concentration=arrival_concentration,
+        reward_clip=mission.learning.reward_clip,
+        collision_reward=mission.learning.collision_reward,
+        arrival_reward=mission.learning.arrival_reward,
+    )
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one decision step did; arrays are (n,)."""
+
+    actions: np.ndarray
+    """Actions flown (after arrival holds and the safety filter)."""
+    live: np.ndarray
+    """The policy was in control at the start of the step (not holding, not crashed)."""
+    rewards: np.ndarray
+    """Algorithm 2 rewards (the paper's score sums them)."""
+    arrived: np.ndarray
+    """The UAV was declared arrived on this step (it holds from now on)."""
+    learnable: np.ndarray
+    """The policy was in control (not holding, not crashed) and its action was flown."""
+    terminated: np.ndarray
+    """The UAV's search ended on this step (arrived or crashed)."""
+    obs: np.ndarray
+    """(n, d) state after the step."""
+    episode_over: bool
+
+
+class Flight:
+    """A swarm episode driven by an external policy."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        swarm: Swarm,
+        arrival: ArrivalTest = "truth",
+    ) -> None:
+        self.mission = mission
+        self.swarm = swarm
+        self.arrival = arrival
+        self.n = swarm.n_agents
+        self.t = 0
+        self.readings: Readings
+        self.cfg: PerceptionConfig
+
+    def start(self) -> np.ndarray:
+        """Begin an episode; returns the first state (n, d)."""
+        self.readings = self.swarm.reset()
+        self.cfg = perception_config(self.mission, self.swarm.map.arrival_concentration)
+        self.t = 0
+        n = self.n
+        self.declared = np.zeros(n, dtype=bool)
+        self.crashed = np.zeros(n, dtype=bool)
+        self.collisions = np.zeros(n, dtype=np.int64)
+        self.reached_step = np.full(n, -1, dtype=np.int64)
+        self.declared_step = np.full(n, -1, dtype=np.int64)
+        self.declared_true = np.zeros(n, dtype=bool)
+        self.score = np.zeros(n, dtype=np.float64)
+        self._note_reached()
+        self._declare()
+        return build_state(self.readings, self.cfg)
+
+    @property
+    def live(self) -> np.ndarray:
+        """(n,) UAVs under the policy's control."""
+        return ~self.declared & ~self.crashed
+
+    def step(self, policy_actions: np.ndarray) -> StepOutcome:
+        """Fly one decision period with the policy's actions for every UAV."""
+        ep = self.mission.episode
+        live = self.live
+        actions = np.where(live, np.asarray(policy_actions, dtype=np.int64), STAY)
+        if self.mission.safety.separation_rule:
+            actions = separation_filter(
+                self.readings.positions,
+                actions,
+                ep.speed,
+                ep.decision_period,
+                self.mission.safety.min_separation,
+                ~self.crashed,
+            )
+        learnable = live & (actions == np.asarray(policy_actions))
+        gas_before = self.readings.gas
+        self.readings = self.swarm.step(velocity_setpoints(actions, ep.speed))
+        self.t += 1
+        collided = self.readings.collided & ~self.crashed
+        rewards = reward(actions, gas_before, collided, self.declared, self.cfg)
+        rewards = np.where(self.crashed, 0.0, rewards)
+        self.collisions += collided
+        was_declared = self.declared.copy()
+        if ep.end_on_collision:
+            self.crashed |= collided
+        self._note_reached()
+        self._declare()
+        arrived_now = self.declared & ~was_declared & ~self.crashed
+        self.score += rewards
+        terminated = live & (arrived_now | collided)
+        over = self.t >= ep.max_steps or not bool(self.live.any())
+        return StepOutcome(
+            actions=actions,
+            live=live,
+            rewards=rewards,
+            arrived=arrived_now,
+            learnable=learnable,
+            terminated=terminated,
+            obs=build_state(self.readings, self.cfg),
+            episode_over=over,
+        )
+
+    def _within(self) -> np.ndarray:
+        return self.readings.source_distance <= self.mission.episode.success_threshold
+
+    def _note_reached(self) -> None:
+        newly = (self.reached_step < 0) & self._within() & ~self.crashed
+        self.reached_step[newly] = self.t
+
+    def _declare(self) -> None:
+        if self.arrival == "truth":
+            test = self._within()
+        else:
+            test = onboard_arrived(self.readings.gas, self.cfg)
+        newly = test & ~self.declared & ~self.crashed
+        self.declared |= newly
+        self.declared_step[newly] = self.t
+        self.declared_true[newly] = self._within()[newly]
+
+    def success(self) -> np.ndarray:
+        """(n,) UAVs within the success threshold of the source now and not crashed."""
+        return self._within() & ~self.crashed

@@ -1,0 +1,172 @@
+"""State (Algorithm 1), reward (Algorithm 2) and the on-board arrival test, batch-first.
+
+Everything here works from raw readings only, with a leading agent axis ``n``: the same code
+serves one live UAV (n = 1) and the offline trainer (n = hundreds).
+
+Our reading of the paper, where its pseudo-code is garbled or silent (docs/perception.md):
+
+- The sensed gas gradient is the least-squares slope of the readings over the sensor offsets,
+  which is the paper's ``s_right - s_left`` (and front/back, up/down) for a symmetric layout
+  and works for any layout.
+- Algorithm 2 lines 19-28: reward = <t, a>, the inner product of the unit sensed gradient
+  and the unit action direction; a value smaller than ``reward_clip`` in magnitude is pushed
+  to ``+reward_clip`` (if >= 0) or ``-reward_clip``. ``stay`` has no direction: away from the
+  source it earns ``-reward_clip`` (the literal pseudo-code would pay ``+reward_clip`` for
+  hovering anywhere).
+- Collision (clearance to the nearest object <= size_uav) earns ``collision_reward`` (-2);
+  ``stay`` while arrived earns ``arrival_reward`` (+1).
+- The paper's state is scale-invariant, so it cannot tell the source from anywhere else:
+  arrival is decided by a test outside the policy (ground truth in training, the on-board
+  concentration test in flight), and the extended state adds the proximity of the nearest
+  object and a gas-level feature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from companion.actions import DIRECTIONS, STAY
+
+StateKind = Literal["paper", "extended"]
+
+# The extended state's gas level spans this many decades below the arrival concentration.
+_GAS_LEVEL_DECADES = 3.0
+
+
+class RawReadings(Protocol):
+    """What perception needs from the sensors; sim_vehicle's Readings satisfies it."""
+
+    @property
+    def gas(self) -> np.ndarray:
+        """(n, k) gas readings, one per sensor."""
+        ...
+
+    @property
+    def nearest_offset(self) -> np.ndarray:
+        """(n, 3) ENU vector to the nearest point of the nearest object."""
+        ...
+
+    @property
+    def nearest_clearance(self) -> np.ndarray:
+        """(n,) distance to the nearest object's surface (inf if none)."""
+        ...
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Everything Algorithms 1 and 2 and the arrival test need to know about the UAV."""
+
+    sensor_offsets: np.ndarray
+    """(k, 3) ENU offsets of the gas sensors from the body centre, metres."""
+    uav_radius: float = 0.5
+    """size_uav: a clearance at or below this is a collision."""
+    state: StateKind = "paper"
+    ranging_range: float = 15.0
+    """Range of the ranging sensor; the proximity feature is 0 beyond it."""
+    arrival_concentration: float = 1.0
+    """On-board arrival test: mean reading at or above this declares arrival."""
+    reward_clip: float = 0.1
+    collision_reward: float = -2.0
+    arrival_reward: float = 1.0
+    slope: np.ndarray = field(init=False, repr=False, compare=False)
+    """(3, k) least-squares slope operator over the centred offsets (derived)."""
+
+    def __post_init__(self) -> None:
+        offsets = np.asarray(self.sensor_offsets, dtype=np.float64)
+        if offsets.ndim != 2 or offsets.shape[1] != 3 or offsets.shape[0] < 2:
+            raise ValueError(f"sensor_offsets must be (k>=2, 3), got {offsets.shape}")
+        centred = offsets - offsets.mean(axis=0)
+        if np.linalg.matrix_rank(centred) < 3:
+            raise ValueError("sensor_offsets must span 3 dimensions to sense a 3D gradient")
+        object.__setattr__(self, "sensor_offsets", offsets)
+        # Least-squares slope operator, computed once: g = pinv(P - mean P) @ (s - mean s).
+        object.__setattr__(self, "slope", np.linalg.pinv(centred))
+
+    @property
+    def n_sensors(self) -> int:
+        return int(self.sensor_offsets.shape[0])
+
+    @property
+    def state_size(self) -> int:
+        """n_sensor + 4 for the paper's state (16 with 12 sensors), + 2 for extended."""
+        return self.n_sensors + 4 + (2 if self.state == "extended" else 0)
+
+
+def gas_state(gas: np.ndarray) -> np.ndarray:
+    """Algorithm 1 lines 2-13: readings minus their mean, divided by the largest |deviation|.
+
+    gas: (n, k) -> (n, k) in [-1, 1]; all-equal readings give zeros (no direction sensed).
+    """
+    gas = np.asarray(gas, dtype=np.float64)
+    deviation = gas - gas.mean(axis=1, keepdims=True)
+    s_max = np.abs(deviation).max(axis=1, keepdims=True)
+    return np.divide(deviation, s_max, out=np.zeros_like(deviation), where=s_max > 0)
+
+
+def object_state(clearance: np.ndarray, offset: np.ndarray, uav_radius: float) -> np.ndarray:
+    """Algorithm 1 lines 15-22: collision flag (-1 collided, 1 clear) and unit vector (n, 4)."""
+    clearance = np.asarray(clearance, dtype=np.float64)
+    offset = np.asarray(offset, dtype=np.float64)
+    flag = np.where(clearance <= uav_radius, -1.0, 1.0)
+    norm = np.linalg.norm(offset, axis=1, keepdims=True)
+    unit = np.divide(offset, norm, out=np.zeros_like(offset), where=norm > 0)
+    return np.concatenate([flag[:, None], unit], axis=1)
+
+
+def build_state(readings: RawReadings, cfg: PerceptionConfig) -> np.ndarray:
+    """The policy's input (n, cfg.state_size) as float32."""
+    parts = [
+        gas_state(readings.gas),
+        object_state(readings.nearest_clearance, readings.nearest_offset, cfg.uav_radius),
+    ]
+    if cfg.state == "extended":
+        clearance = np.asarray(readings.nearest_clearance, dtype=np.float64)
+        proximity = np.clip(1.0 - clearance / cfg.ranging_range, 0.0, 1.0)
+        parts.append(proximity[:, None])
+        parts.append(gas_level(readings.gas, cfg.arrival_concentration)[:, None])
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def gas_level(gas: np.ndarray, arrival_concentration: float) -> np.ndarray:
+    """Mean reading on a log scale: 0 at 1/1000 of the arrival level or less, 1 at it."""
+    mean = np.maximum(np.asarray(gas, dtype=np.float64).mean(axis=1), 1e-300)
+    level = 1.0 + np.log10(mean / arrival_concentration) / _GAS_LEVEL_DECADES
+    return np.clip(level, 0.0, 1.0)
+
+
+def sensed_gradient(gas: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
+    """Unit vector (n, 3) of the sensed gas gradient (zero where readings are all equal)."""
+    gas = np.asarray(gas, dtype=np.float64)
+    grad = (gas - gas.mean(axis=1, keepdims=True)) @ cfg.slope.T
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    return np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 0)
+
+
+def reward(
+    actions: np.ndarray,
+    gas: np.ndarray,
+    collided: np.ndarray,
+    arrived: np.ndarray,
+    cfg: PerceptionConfig,
+) -> np.ndarray:
+    """Algorithm 2 for a batch: (n,) rewards of actions (n,) taken on readings gas (n, k).
+
+    ``arrived`` is the arrival decision in force (ground truth in training, the on-board
+    test in flight); ``collided`` is the collision after the move.
+    """
+    actions = np.asarray(actions, dtype=np.int64)
+    inner = np.einsum("nj,nj->n", sensed_gradient(gas, cfg), DIRECTIONS[actions])
+    pushed = np.where(inner >= 0, cfg.reward_clip, -cfg.reward_clip)
+    shaped = np.where(np.abs(inner) < cfg.reward_clip, pushed, inner)
+    stay = actions == STAY
+    shaped = np.where(stay, -cfg.reward_clip, shaped)
+    out = np.where(stay & np.asarray(arrived, dtype=bool), cfg.arrival_reward, shaped)
+    return np.where(np.asarray(collided, dtype=bool), cfg.collision_reward, out)
+
+
+def onboard_arrived(gas: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
+    """On-board arrival test from the readings alone: mean reading >= arrival level (n,)."""
+    return np.asarray(gas, dtype=np.float64).mean(axis=1) >= cfg.arrival_concentration

@@ -1,0 +1,165 @@
+"""Actor and critic networks for many agents at once, with stacked weights.
+
+Each agent has its own actor (state -> 27 action logits) and critic (state -> value), the
+paper's Table 3 shape 16-256-256-256 (its "5 outputs" cannot index 27 actions: the actor
+has 27 outputs and the critic 1). All agents' networks are held as stacked tensors with a
+leading agent axis and evaluated with batched matrix products, so training n agents costs
+one pass, not a Python loop. With n_agents = 1 the same class is the live companion's policy.
+
+Weights leave this module as named float32 arrays in ``torch.nn.Linear`` layout
+(``actor.0.weight`` is (out, in)), the format federation and checkpoints use.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+NamedArrays = dict[str, np.ndarray]
+
+
+class StackedMLP(nn.Module):
+    """n independent tanh MLPs with identical shapes; input (n, b, in) -> (n, b, out)."""
+
+    def __init__(
+        self,
+        n_models: int,
+        sizes: Sequence[int],
+        out_gain: float,
+        generator: torch.Generator,
+    ) -> None:
+        super().__init__()
+        self.n_models = n_models
+        self.sizes = tuple(sizes)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        n_layers = len(sizes) - 1
+        for i, (fan_in, fan_out) in enumerate(itertools.pairwise(sizes)):
+            gain = out_gain if i == n_layers - 1 else float(np.sqrt(2.0))
+            w = torch.empty(n_models, fan_out, fan_in)
+            for m in range(n_models):
+                # Orthogonal init per model (CleanRL's layer_init), from the passed generator.
+                w[m] = _orthogonal(fan_out, fan_in, gain, generator)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(n_models, 1, fan_out)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, x, w.transpose(1, 2))
+            if i < last:
+                x = torch.tanh(x)
+        return x
+
+
+def _orthogonal(rows: int, cols: int, gain: float, generator: torch.Generator) -> torch.Tensor:
+    flat = torch.randn(max(rows, cols), min(rows, cols), generator=generator)
+    q, r = torch.linalg.qr(flat)
+    q = q * torch.sign(torch.diagonal(r))
+    if rows < cols:
+        q = q.T
+    return gain * q[:rows, :cols].contiguous()
+
+
+class ActorCritic(nn.Module):
+    """Actor and critic of ``n_agents`` agents (stacked)."""
+
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        n_actions: int,
+        actor_hidden: Sequence[int] = (256, 256, 256),
+        critic_hidden: Sequence[int] = (256, 256, 256),
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        self.n_agents = n_agents
+        self.obs_dim = obs_dim
+        self.n_actions = n_actions
+        self.actor = StackedMLP(n_agents, (obs_dim, *actor_hidden, n_actions), 0.01, gen)
+        self.critic = StackedMLP(n_agents, (obs_dim, *critic_hidden, 1), 1.0, gen)
+
+    def logits_and_values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (n, b, d) -> logits (n, b, A), values (n, b)."""
+        return self.actor(obs), self.critic(obs).squeeze(-1)
+
+    @torch.no_grad()
+    def act(
+        self, obs: np.ndarray, generator: torch.Generator, greedy: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One decision for every agent: obs (n, d) -> actions, log-probs, values, each (n,).
+
+        With ``n_agents == 1`` and n > 1 rows, the one model acts for every row (the
+        centralized baseline's shared policy).
+        """
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        x = x.unsqueeze(1) if self.n_agents > 1 or x.shape[0] == 1 else x.unsqueeze(0)
+        logits, values = self.logits_and_values(x)
+        logp_all = torch.log_softmax(logits, dim=-1)
+        if greedy:
+            actions = logp_all.argmax(dim=-1)
+        else:
+            actions = torch.multinomial(
+                logp_all.exp().reshape(-1, self.n_actions), 1, generator=generator
+            )
+            actions = actions.reshape(logp_all.shape[:-1])
+        logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        return (
+            actions.reshape(-1).numpy(),
+            logp.reshape(-1).numpy(),
+            values.reshape(-1).numpy(),
+        )
+
+    @torch.no_grad()
+    def values(self, obs: np.ndarray) -> np.ndarray:
+        """Critic values (n,) of obs (n, d), one row per agent (or all rows, one model)."""
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        x = x.unsqueeze(1) if self.n_agents > 1 or x.shape[0] == 1 else x.unsqueeze(0)
+        return self.critic(x).reshape(-1).numpy()
+
+    # -- named weights ---------------------------------------------------------------
+    def _named_stacks(self) -> list[tuple[str, torch.Tensor]]:
+        out = []
+        for net_name, net in (("actor", self.actor), ("critic", self.critic)):
+            for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+                out.append((f"{net_name}.{i}.weight", w))
+                out.append((f"{net_name}.{i}.bias", b))
+        return out
+
+    def get_weights(self, agent: int) -> NamedArrays:
+        """Agent ``agent``'s networks as named float32 arrays (nn.Linear layout)."""
+        out: NamedArrays = {}
+        for name, t in self._named_stacks():
+            arr = t.detach()[agent]
+            out[name] = (arr.squeeze(0) if name.endswith(".bias") else arr).numpy().copy()
+        return out
+
+    @torch.no_grad()
+    def set_weights(self, agent: int, weights: NamedArrays) -> None:
+        """Load named arrays (as :meth:`get_weights` gives) into agent ``agent``."""
+        stacks = dict(self._named_stacks())
+        missing = set(stacks) - set(weights)
+        extra = set(weights) - set(stacks)
+        if missing or extra:
+            raise ValueError(
+                f"weights do not match the network: missing {sorted(missing)}, "
+                f"unexpected {sorted(extra)}"
+            )
+        for name, t in stacks.items():
+            arr = torch.as_tensor(np.asarray(weights[name], dtype=np.float32))
+            target = t[agent]
+            expected = target.shape[1:] if name.endswith(".bias") else target.shape
+            if tuple(arr.shape) != tuple(expected):
+                raise ValueError(
+                    f"{name}: expected shape {tuple(expected)}, got {tuple(arr.shape)}"
+                )
+            target.copy_(arr.reshape(target.shape))
+
+    def n_parameters_per_agent(self) -> int:
+        return sum(int(t[0].numel()) for _, t in self._named_stacks())

@@ -1,0 +1,336 @@
+"""PPO with the clipped objective, for many agents' stacked networks in one pass.
+
+Follows CleanRL's ``ppo.py`` (GAE with ``nextnonterminal``, diagnostics ``approx_kl``,
+``clipfrac``, ``explained_variance``) with two corrections over the paper's reference [42]:
+advantages never leak across an episode's end, and an episode cut off by the time limit
+bootstraps from the value of the state it was cut in (``truncation_values``).
+
+Data is laid out per model: ``(m, B, ...)`` where m is the number of stacked models (agents
+in FRL, 1 for the centralized learner) and B the samples each model trains on. Samples a
+model must not learn from (steps after its UAV arrived, crashed or was held by the safety
+layer) carry ``valid = False`` and are left out of its losses; a model with no valid sample
+in a minibatch is not moved by that optimizer step (its weights and Adam moments are put
+back), exactly as if it had skipped the step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from companion.policy import ActorCritic
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters; the defaults are the paper's Table 3."""
+
+    learning_rate: float = 3e-4
+    """Adam step size (Table 3)."""
+    minibatch_size: int = 5
+    """Samples per model per optimizer step (Table 3)."""
+    epochs: int = 4
+    """Passes over the rollout per update (Table 3)."""
+    gamma: float = 0.99
+    """Discount factor (Table 3)."""
+    gae_lambda: float = 0.95
+    """GAE λ (Table 3)."""
+    clip_coef: float = 0.2
+    """Clipping parameter ε of L^CLIP (Table 3)."""
+    vf_coef: float = 0.5
+    """Value-loss coefficient (Table 3)."""
+    ent_coef: float = 0.0
+    """Entropy bonus; the paper has none."""
+    max_grad_norm: float | None = 0.5
+    """Gradient-norm clip, per model and per network (actor, critic); None disables it."""
+    normalize_advantages: bool = False
+    """Normalize advantages per minibatch (off: a minibatch is 5 samples)."""
+
+
+class Batch(NamedTuple):
+    """One update's training data, per model: every array is (m, B) or (m, B, d)."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    values: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    valid: torch.Tensor
+
+
+def compute_gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    dones: np.ndarray,
+    last_values: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+    truncation_values: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Advantages and returns (T, n) by GAE, not leaking across episode ends.
+
+    rewards, values, dones: (T, n); ``dones[t]`` is True when the episode ended after step
+    t (terminated or truncated). last_values (n,): value of the state after the last step,
+    used when the last step did not end an episode. truncation_values (T, n): where an
+    episode was cut off by the time limit after step t, the value of the state it was cut
+    in (0 where it truly terminated); it is bootstrapped as ``r + γ V(s_cut)``.
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    dones_f = np.asarray(dones, dtype=np.float64)
+    if truncation_values is not None:
+        rewards = rewards + gamma * np.asarray(truncation_values, dtype=np.float64)
+    horizon = rewards.shape[0]
+    advantages = np.zeros_like(rewards)
+    last_gae = np.zeros(rewards.shape[1:], dtype=np.float64)
+    next_values = np.asarray(last_values, dtype=np.float64)
+    for t in reversed(range(horizon)):
+        next_nonterminal = 1.0 - dones_f[t]
+        delta = rewards[t] + gamma * next_values * next_nonterminal - values[t]
+        last_gae = delta + gamma * gae_lambda * next_nonterminal * last_gae
+        advantages[t] = last_gae
+        next_values = values[t]
+    return advantages, advantages + values
+
+
+class RolloutBuffer:
+    """Preallocated trajectory memory of ``horizon`` steps for n agents (SB3's idea)."""
+
+    def __init__(self, horizon: int, n_agents: int, obs_dim: int) -> None:
+        self.horizon, self.n_agents, self.obs_dim = horizon, n_agents, obs_dim
+        self.obs = np.zeros((horizon, n_agents, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((horizon, n_agents), dtype=np.int64)
+        self.logprobs = np.zeros((horizon, n_agents), dtype=np.float32)
+        self.values = np.zeros((horizon, n_agents), dtype=np.float32)
+        self.rewards = np.zeros((horizon, n_agents), dtype=np.float32)
+        self.dones = np.zeros((horizon, n_agents), dtype=bool)
+        self.truncation_values = np.zeros((horizon, n_agents), dtype=np.float32)
+        self.valid = np.zeros((horizon, n_agents), dtype=bool)
+        self.pos = 0
+
+    @property
+    def full(self) -> bool:
+        return self.pos >= self.horizon
+
+    def add(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        logprobs: np.ndarray,
+        values: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        valid: np.ndarray,
+        truncation_values: np.ndarray | None = None,
+    ) -> None:
+        """Store one step for every agent (arrays with a leading agent axis)."""
+        if self.full:
+            raise RuntimeError("rollout buffer is full; call batch() and reset() first")
+        t = self.pos
+        self.obs[t], self.actions[t], self.logprobs[t] = obs, actions, logprobs
+        self.values[t], self.rewards[t], self.dones[t], self.valid[t] = (
+            values,
+            rewards,
+            dones,
+            valid,
+        )
+        self.truncation_values[t] = 0.0 if truncation_values is None else truncation_values
+        self.pos += 1
+
+    def reset(self) -> None:
+        self.pos = 0
+
+    def batch(self, last_values: np.ndarray, cfg: PPOConfig) -> Batch:
+        """GAE over the stored steps, laid out per agent: (n, T, ...)."""
+        t = self.pos
+        adv, ret = compute_gae(
+            self.rewards[:t],
+            self.values[:t],
+            self.dones[:t],
+            last_values,
+            cfg.gamma,
+            cfg.gae_lambda,
+            self.truncation_values[:t],
+        )
+        return per_model_batch(
+            self.obs[:t],
+            self.actions[:t],
+            self.logprobs[:t],
+            self.values[:t],
+            adv,
+            ret,
+            self.valid[:t],
+        )
+
+
+def per_model_batch(
+    obs: np.ndarray,
+    actions: np.ndarray,
+    logprobs: np.ndarray,
+    values: np.ndarray,
+    advantages: np.ndarray,
+    returns: np.ndarray,
+    valid: np.ndarray,
+    n_models: int | None = None,
+) -> Batch:
+    """Time-major (T, n, ...) arrays to a per-model Batch (m, B, ...).
+
+    With ``n_models`` None every agent is its own model (m = n, B = T); with 1, all agents'
+    samples train one shared model (m = 1, B = T * n), as the centralized learner does.
+    """
+
+    def lay(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+        x = np.swapaxes(x, 0, 1)  # (n, T, ...)
+        if n_models == 1:
+            x = x.reshape(1, -1, *x.shape[2:])
+        return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
+
+    return Batch(
+        obs=lay(obs, torch.float32),
+        actions=lay(actions, torch.int64),
+        logprobs=lay(logprobs, torch.float32),
+        values=lay(values, torch.float32),
+        advantages=lay(advantages, torch.float32),
+        returns=lay(returns, torch.float32),
+        valid=lay(valid, torch.bool),
+    )
+
+
+class PPO:
+    """Clipped-objective PPO over the stacked networks of an :class:`ActorCritic`."""
+
+    def __init__(self, policy: ActorCritic, cfg: PPOConfig, seed: int = 0) -> None:
+        self.policy = policy
+        self.cfg = cfg
+        self.params = list(policy.parameters())
+        # Gradient norms are clipped per model and per network: the critic's gradients
+        # (returns reach ~1/(1-γ)) must not shrink the actor's step.
+        self.clip_groups = [list(policy.actor.parameters()), list(policy.critic.parameters())]
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.learning_rate, eps=1e-5, fused=True)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.n_updates = 0
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """``epochs`` passes of minibatch steps over the batch; returns diagnostics."""
+        cfg = self.cfg
+        m, b = batch.actions.shape
+        n_valid = batch.valid.sum(dim=1)  # (m,)
+        if int(n_valid.sum()) == 0:
+            return {}
+        n_minibatches = max(1, -(-b // cfg.minibatch_size))
+        stats: dict[str, list[float]] = {
+            "policy_loss": [],
+            "value_loss": [],
+            "entropy": [],
+            "approx_kl": [],
+            "clipfrac": [],
+        }
+        rows = torch.arange(m).unsqueeze(1)
+        for _ in range(cfg.epochs):
+            # Each model shuffles its own valid samples and deals them round-robin to the
+            # minibatches, so every minibatch gets some when the model has enough of them.
+            keys = torch.rand(m, b, generator=self.generator)
+            keys = torch.where(batch.valid, keys, keys + 2.0)
+            order = torch.argsort(keys, dim=1)
+            rank = torch.arange(b).expand(m, b)
+            slot_valid = rank < n_valid.unsqueeze(1)
+            for j in range(n_minibatches):
+                cols = order[:, j::n_minibatches]
+                mask = slot_valid[:, j::n_minibatches]
+                self._step(batch, rows, cols, mask, stats)
+        self.n_updates += 1
+        out = {k: float(np.mean(v)) for k, v in stats.items() if v}
+        valid = batch.valid
+        y, v = batch.returns[valid], batch.values[valid]
+        var_y = float(torch.var(y)) if y.numel() > 1 else 0.0
+        out["explained_variance"] = (
+            float("nan") if var_y == 0 else 1.0 - float(torch.var(y - v)) / var_y
+        )
+        return out
+
+    def _step(
+        self,
+        batch: Batch,
+        rows: torch.Tensor,
+        cols: torch.Tensor,
+        mask: torch.Tensor,
+        stats: dict[str, list[float]],
+    ) -> None:
+        cfg = self.cfg
+        maskf = mask.float()
+        count = maskf.sum(dim=1)  # (m,)
+        idle = count == 0
+        if bool(idle.all()):
+            return
+        denom = count.clamp(min=1.0)
+        obs = batch.obs[rows, cols]
+        actions = batch.actions[rows, cols]
+        logits, new_values = self.policy.logits_and_values(obs)
+        logp_all = torch.log_softmax(logits, dim=-1)
+        new_logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        entropy = -(logp_all.exp() * logp_all).sum(dim=-1)
+        adv = batch.advantages[rows, cols]
+        if cfg.normalize_advantages:
+            mean = (adv * maskf).sum(1, keepdim=True) / denom.unsqueeze(1)
+            var = (((adv - mean) ** 2) * maskf).sum(1, keepdim=True) / denom.unsqueeze(1)
+            adv = (adv - mean) / (var.sqrt() + 1e-8)
+        log_ratio = new_logp - batch.logprobs[rows, cols]
+        ratio = log_ratio.exp()
+        pg = torch.max(
+            -adv * ratio, -adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
+        )
+        v_loss = 0.5 * (new_values - batch.returns[rows, cols]) ** 2
+        per_sample = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+        # Sum over models of each model's mean loss: the models' gradients stay independent
+        # and each is scaled exactly as if it trained alone.
+        loss = ((per_sample * maskf).sum(dim=1) / denom).sum()
+        self.optimizer.zero_grad(set_to_none=False)
+        loss.backward()
+        if cfg.max_grad_norm is not None:
+            self._clip_per_model(cfg.max_grad_norm)
+        saved = self._save_rows(idle) if bool(idle.any()) else None
+        self.optimizer.step()
+        if saved is not None:
+            self._restore_rows(idle, saved)
+        with torch.no_grad():
+            n = float(count.sum())
+            stats["policy_loss"].append(float((pg * maskf).sum()) / n)
+            stats["value_loss"].append(float((v_loss * maskf).sum()) / n)
+            stats["entropy"].append(float((entropy * maskf).sum()) / n)
+            stats["approx_kl"].append(float((((ratio - 1) - log_ratio) * maskf).sum()) / n)
+            clipped = ((ratio - 1.0).abs() > cfg.clip_coef).float()
+            stats["clipfrac"].append(float((clipped * maskf).sum()) / n)
+
+    def _clip_per_model(self, max_norm: float) -> None:
+        with torch.no_grad():
+            for group in self.clip_groups:
+                grads = [p.grad for p in group if p.grad is not None]
+                sq = torch.zeros(self.policy.n_agents)
+                for g in grads:
+                    sq += g.pow(2).flatten(1).sum(dim=1)
+                coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
+                if bool((coef < 1.0).any()):
+                    for g in grads:
+                        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+
+    def _save_rows(self, idle: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+        saved = []
+        for p in self.params:
+            state = self.optimizer.state.get(p, {})
+            tensors = [p.data[idle].clone()]
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in state:
+                    tensors.append(state[key][idle].clone())
+            saved.append(tuple(tensors))
+        return saved
+
+    def _restore_rows(self, idle: torch.Tensor, saved: list[tuple[torch.Tensor, ...]]) -> None:
+        for p, tensors in zip(self.params, saved, strict=True):
+            p.data[idle] = tensors[0]
+            state = self.optimizer.state.get(p, {})
+            for key, value in zip(("exp_avg", "exp_avg_sq"), tensors[1:], strict=False):
+                state[key][idle] = value

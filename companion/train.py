@@ -1,0 +1,297 @@
+"""Offline training against the bundled simulator: FRL, centralized RL, independent learners.
+
+- ``frl`` (the paper): every UAV trains its own PPO learner on its own experience; every
+  ``round_period`` episodes the local weights go through the simulated lossy channel to
+  the strategy (FedAvg by default) and the global model comes back (Section 4.2).
+- ``central`` (Section 5.2's baseline): the UAVs fly one shared model; after each flight
+  their raw trajectories are shipped to the server, which trains on them and sends the
+  model back.
+- ``independent``: local PPO with no federation at all.
+
+All UAVs fly in the same world at once, so they can collide with each other. Per-episode,
+per-agent metrics go to ``episodes.csv``; the final model to ``model.safetensors``.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from companion.actions import N_ACTIONS
+from companion.flight import Flight
+from companion.policy import ActorCritic
+from companion.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae, per_model_batch
+from companion.weights import model_nbytes, save_checkpoint
+from fedserver.channel import SimulatedChannel
+from missions import Mission
+from sim_vehicle import Swarm
+
+Mode = Literal["frl", "central", "independent"]
+
+CSV_FIELDS = (
+    "episode",
+    "agent",
+    "score",
+    "score_avg100",
+    "reached",
+    "steps_to_source",
+    "success",
+    "collisions",
+    "bytes_sent",
+    "bytes_received",
+    "env_steps",
+    "final_east",
+    "final_north",
+    "final_up",
+    "source_east",
+    "source_north",
+    "source_up",
+)
+
+
+def ppo_config(mission: Mission) -> PPOConfig:
+    """The PPO settings a mission's learning section gives."""
+    lc = mission.learning
+    return PPOConfig(
+        learning_rate=lc.learning_rate,
+        minibatch_size=lc.minibatch_size,
+        epochs=lc.epochs,
+        gamma=lc.gamma,
+        gae_lambda=lc.gae_lambda,
+        clip_coef=lc.clip_coef,
+        vf_coef=lc.vf_coef,
+        ent_coef=lc.ent_coef,
+        max_grad_norm=lc.max_grad_norm,
+        normalize_advantages=lc.normalize_advantages,
+    )
+
+
+def make_policy(mission: Mission, n_models: int, obs_dim: int, seed: int) -> ActorCritic:
+    lc = mission.learning
+    return ActorCritic(n_models, obs_dim, N_ACTIONS, lc.actor_hidden, lc.critic_hidden, seed)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a training run produced."""
+
+    policy: ActorCritic
+    """Trained networks (one model per agent, or one shared model for ``central``)."""
+    global_weights: dict[str, np.ndarray]
+    """The model to deploy: the federated global model, the central model, or agent 0's."""
+    csv_path: Path
+    model_path: Path
+    wall_time_s: float
+    env_steps: int
+    final_score_avg100: float
+
+
+def train(
+    mission: Mission,
+    *,
+    mode: Mode = "frl",
+    n_agents: int | None = None,
+    episodes: int = 300,
+    seed: int = 0,
+    out_dir: Path,
+    progress: bool = True,
+) -> TrainResult:
+    """Train on the bundled simulator and write episodes.csv and model.safetensors."""
+    torch.set_num_threads(mission.learning.torch_threads)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seeds = np.random.SeedSequence(seed).spawn(4)
+    rng_world, rng_channel = (np.random.default_rng(s) for s in seeds[:2])
+    swarm = Swarm(mission, rng_world, n_agents=n_agents)
+    n = swarm.n_agents
+    flight = Flight(mission, swarm, arrival="truth")
+    obs = flight.start()
+    obs_dim = obs.shape[1]
+    cfg = ppo_config(mission)
+    shared = mode == "central"
+    policy = make_policy(mission, 1 if shared else n, obs_dim, seed)
+    if not shared:
+        # Section 4.2: the server sends one initial global model to every UAV.
+        init = policy.get_weights(0)
+        for i in range(1, n):
+            policy.set_weights(i, init)
+    learner = PPO(policy, cfg, seed=seed)
+    act_gen = torch.Generator().manual_seed(int(seeds[2].generate_state(1)[0]))
+    channel = SimulatedChannel(mission.federation, n) if mode == "frl" else None
+    global_weights = policy.get_weights(0)
+    model_bytes = model_nbytes(global_weights)
+    horizon = mission.learning.horizon
+    buffer = RolloutBuffer(horizon if not shared else mission.episode.max_steps, n, obs_dim)
+    experience = np.zeros(n, dtype=np.int64)
+    # An arrived UAV holds and earns arrival_reward on every later step (Algorithm 2, stay
+    # at the target). Those steps are not the policy's, so the learner ends the trajectory
+    # at arrival and is paid their discounted sum instead: the value of the absorbing state.
+    # Paying only one +1 would make a UAV that orbits the source, collecting shaping reward,
+    # worth more than one that arrives.
+    arrival_value = cfg.gamma * mission.learning.arrival_reward / (1.0 - cfg.gamma)
+    recent: deque[float] = deque(maxlen=100)
+    env_steps = 0
+    t0 = time.perf_counter()
+    csv_path = out_dir / "episodes.csv"
+    bar = tqdm(range(episodes), desc=f"train {mode} x{n}", disable=not progress, unit="ep")
+    with csv_path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        for episode in bar:
+            if episode > 0:
+                obs = flight.start()
+            bytes_up = np.zeros(n, dtype=np.int64)
+            bytes_down = np.zeros(n, dtype=np.int64)
+            over = False
+            while not over:
+                actions, logp, values = policy.act(obs, act_gen)
+                out = flight.step(actions)
+                over = out.episode_over
+                valid = out.learnable
+                # An agent's trajectory ends when it arrives or crashes, at the time limit,
+                # and on every step it was not in control; the time limit bootstraps.
+                truncated = out.live & ~out.terminated & over
+                trunc_values = (
+                    np.where(truncated, policy.values(out.obs), 0.0) if truncated.any() else None
+                )
+                dones = out.terminated | over | ~out.live
+                buffer.add(
+                    obs,
+                    out.actions,
+                    logp,
+                    values,
+                    out.rewards + arrival_value * out.arrived,
+                    dones,
+                    valid,
+                    trunc_values,
+                )
+                experience += valid
+                env_steps += int(valid.sum())
+                obs = out.obs
+                if not shared and buffer.full:
+                    learner.update(buffer.batch(policy.values(obs), cfg))
+                    buffer.reset()
+            if shared:
+                bytes_up += _central_round(buffer, policy, learner, cfg, obs_dim)
+                bytes_down += model_bytes
+                global_weights = policy.get_weights(0)
+            elif channel is not None and (episode + 1) % mission.federation.round_period == 0:
+                global_weights, up, down = _federate(
+                    channel, episode, policy, experience, global_weights, rng_channel
+                )
+                bytes_up += up
+                bytes_down += down
+                experience[:] = 0
+            _write_episode(writer, episode, flight, recent, bytes_up, bytes_down)
+            bar.set_postfix(score=f"{np.mean(recent):.2f}")
+    if mode == "independent":
+        global_weights = policy.get_weights(0)
+    model_path = out_dir / "model.safetensors"
+    save_checkpoint(model_path, global_weights, mission, obs_dim)
+    return TrainResult(
+        policy=policy,
+        global_weights=global_weights,
+        csv_path=csv_path,
+        model_path=model_path,
+        wall_time_s=time.perf_counter() - t0,
+        env_steps=env_steps,
+        final_score_avg100=float(np.mean(recent)) if recent else float("nan"),
+    )
+
+
+def _federate(
+    channel: SimulatedChannel,
+    episode: int,
+    policy: ActorCritic,
+    experience: np.ndarray,
+    global_weights: dict[str, np.ndarray],
+    rng: np.random.Generator,
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    n = policy.n_agents
+    local = [policy.get_weights(i) for i in range(n)]
+    weights = [float(max(1, e)) for e in experience]
+    result = channel.run_round(episode, local, weights, global_weights, rng)
+    if result.new_global is None:
+        return global_weights, result.bytes_up, result.bytes_down
+    for i in np.flatnonzero(result.received):
+        policy.set_weights(int(i), result.new_global)
+    return result.new_global, result.bytes_up, result.bytes_down
+
+
+def _central_round(
+    buffer: RolloutBuffer,
+    policy: ActorCritic,
+    learner: PPO,
+    cfg: PPOConfig,
+    obs_dim: int,
+) -> np.ndarray:
+    """Ship the flight's raw trajectories to the server and train the shared model there."""
+    t = buffer.pos
+    valid = buffer.valid[:t]
+    adv, ret = compute_gae(
+        buffer.rewards[:t],
+        buffer.values[:t],
+        buffer.dones[:t],
+        np.zeros(buffer.n_agents),
+        cfg.gamma,
+        cfg.gae_lambda,
+        buffer.truncation_values[:t],
+    )
+    batch = per_model_batch(
+        buffer.obs[:t],
+        buffer.actions[:t],
+        buffer.logprobs[:t],
+        buffer.values[:t],
+        adv,
+        ret,
+        valid,
+        n_models=1,
+    )
+    learner.update(batch)
+    buffer.reset()
+    # Raw data per step: the state, the action, the reward and the done flag, float32 each.
+    return valid.sum(axis=0).astype(np.int64) * (obs_dim + 3) * 4
+
+
+def _write_episode(
+    writer: csv.DictWriter[str],
+    episode: int,
+    flight: Flight,
+    recent: deque[float],
+    bytes_up: np.ndarray,
+    bytes_down: np.ndarray,
+) -> None:
+    success = flight.success()
+    recent.append(float(flight.score.mean()))
+    avg = float(np.mean(recent))
+    positions = flight.readings.positions
+    source = flight.swarm.map.sources[0]
+    for i in range(flight.n):
+        writer.writerow(
+            {
+                "episode": episode,
+                "agent": i,
+                "score": round(float(flight.score[i]), 4),
+                "score_avg100": round(avg, 4),
+                "reached": int(flight.reached_step[i] >= 0),
+                "steps_to_source": int(flight.reached_step[i]),
+                "success": int(success[i]),
+                "collisions": int(flight.collisions[i]),
+                "bytes_sent": int(bytes_up[i]),
+                "bytes_received": int(bytes_down[i]),
+                "env_steps": flight.t,
+                "final_east": round(float(positions[i, 0]), 3),
+                "final_north": round(float(positions[i, 1]), 3),
+                "final_up": round(float(positions[i, 2]), 3),
+                "source_east": round(float(source[0]), 3),
+                "source_north": round(float(source[1]), 3),
+                "source_up": round(float(source[2]), 3),
+            }
+        )

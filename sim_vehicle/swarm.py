@@ -1,0 +1,271 @@
+"""A batched swarm of point-mass UAVs in one simulated world, stepped in lockstep.
+
+Every array has the agent axis first. The swarm is the only stateful part of the world
+model: the map, the flight state and who is still flying.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial.distance import cdist
+
+from missions import Mission
+from sim_vehicle import dynamics
+from sim_vehicle._arrays import BoolArray, FloatArray, points_array, row_norms
+from sim_vehicle.dynamics import PointMassState
+from sim_vehicle.sensors import GasSensors, sensor_offsets
+from sim_vehicle.world import MapState, generate_map, start_positions
+
+
+@dataclass(frozen=True, eq=False)
+class Readings:
+    """What the swarm's sensors (and, for simulation only, the ground truth) say.
+
+    n = agents, k = gas sensors. A UAV that crashed during the last step still shows in
+    that step's readings (at its crash position, so others see what it hit); from the next
+    step on it is no obstacle and its row keeps the values of the step it crashed in.
+    """
+
+    positions: FloatArray
+    """(n, 3) ENU metres."""
+    velocities: FloatArray
+    """(n, 3) ENU m/s."""
+    gas: FloatArray
+    """(n, k) noisy concentration per sensor."""
+    sensor_offsets: FloatArray
+    """(k, 3) sensor offsets from the body centre, ENU metres."""
+    nearest_offset: FloatArray
+    """(n, 3) from the UAV centre to the nearest point of the nearest object (another
+    active UAV or a tower, horizontal for a tower); zeros when there is no object."""
+    nearest_clearance: FloatArray
+    """(n,) distance to that object's surface (UAV: centre distance - uav_radius; tower:
+    horizontal distance - tower radius); +inf when there is no object."""
+    nearest_is_uav: BoolArray
+    """(n,) whether the nearest object is a UAV."""
+    collided: BoolArray
+    """(n,) clearance <= uav_radius at any physics sub-step of the last step."""
+    source_offset: FloatArray
+    """(n, 3) TRUE vector to the nearest source: simulation-only ground truth."""
+    source_distance: FloatArray
+    """(n,) TRUE 3D distance to the nearest source: simulation-only ground truth."""
+    active: BoolArray
+    """(n,) False for UAVs out of the episode after a crash (episode.end_on_collision)."""
+
+    def __post_init__(self) -> None:
+        for value in vars(self).values():
+            value.setflags(write=False)
+
+
+class Swarm:
+    """n point-mass UAVs with gas sensors in a world whose map changes now and then."""
+
+    def __init__(
+        self, mission: Mission, rng: np.random.Generator, n_agents: int | None = None
+    ) -> None:
+        n = mission.swarm.n_uavs if n_agents is None else n_agents
+        if n < 1:
+            raise ValueError(f"n_agents: need at least one UAV, got {n}")
+        self.mission = mission
+        self.n_agents = n
+        # Separate streams: the maps and starts of a seed do not depend on the noise level
+        # or the number of steps flown.
+        self._map_rng, self._start_rng, self._noise_rng = rng.spawn(3)
+        self._offsets = sensor_offsets(mission.sensors)
+        self._map = generate_map(mission, self._map_rng)
+        self._sensors = GasSensors(self._offsets, self._map.noise_std)
+        self._resets = 0
+        episode = mission.episode
+        self._substeps = max(1, round(episode.decision_period * episode.physics_rate))
+        self._dt = episode.decision_period / self._substeps
+        (e0, e1), (n0, n1) = mission.area.bounds
+        self._lower = np.tile([e0, n0, 0.0], (n, 1))
+        self._upper = np.tile([e1, n1, 0.0], (n, 1))
+        self._state: PointMassState | None = None
+        self._active = np.ones(n, dtype=bool)
+        self._readings: Readings | None = None
+
+    @property
+    def map(self) -> MapState:
+        """The current map (the first one exists before the first reset)."""
+        return self._map
+
+    @property
+    def sensors(self) -> GasSensors:
+        """The gas sensors of every UAV, with this map's noise level."""
+        return self._sensors
+
+    def concentration(self, points: npt.ArrayLike) -> FloatArray:
+        """True concentration at (m, 3) ENU points: (m,)."""
+        return self._map.plume.concentration(points)
+
+    def reset(
+        self, positions: npt.ArrayLike | None = None, map_state: MapState | None = None
+    ) -> Readings:
+        """Start an episode: a new map every map_change_period resets, new starts, all active.
+
+        ``map_state`` replaces the current map from now on (the schedule of map changes
+        goes on counting resets); ``positions`` (n, 3) ENU replaces the drawn start
+        positions as given. Both are for scenarios, evaluation and tests.
+        """
+        if map_state is not None:
+            self._use_map(map_state)
+        elif self._resets > 0 and self._resets % self.mission.world.map_change_period == 0:
+            self._use_map(generate_map(self.mission, self._map_rng))
+        self._resets += 1
+        if positions is None:
+            starts = start_positions(self.mission, self._map, self.n_agents, self._start_rng)
+        else:
+            starts = points_array(positions, 3, "positions").copy()
+            if starts.shape[0] != self.n_agents or not np.all(np.isfinite(starts)):
+                raise ValueError(
+                    f"positions: expected {self.n_agents} finite rows of (east, north, up) "
+                    f"metres, got shape {starts.shape}"
+                )
+        self._state = PointMassState(starts, np.zeros_like(starts))
+        self._active = np.ones(self.n_agents, dtype=bool)
+        self._readings = None
+        self._readings = self._read(self._state, np.zeros(self.n_agents, dtype=bool), self._active)
+        return self._readings
+
+    def _use_map(self, map_state: MapState) -> None:
+        self._map = map_state
+        self._sensors = GasSensors(self._offsets, map_state.noise_std)
+
+    def readings(self) -> Readings:
+        """Readings of the current state: what the last reset or step returned."""
+        if self._readings is None:
+            raise RuntimeError("Swarm.readings: call reset() first")
+        return self._readings
+
+    def step(self, vel_setpoints: npt.ArrayLike) -> Readings:
+        """Fly (n, 3) ENU velocity setpoints for one decision period; crashed UAVs stay put."""
+        state = self._state
+        if state is None:
+            raise RuntimeError("Swarm.step: call reset() first")
+        setpoints = points_array(vel_setpoints, 3, "vel_setpoints")
+        if setpoints.shape[0] != self.n_agents or not np.all(np.isfinite(setpoints)):
+            raise ValueError(
+                f"vel_setpoints: expected {self.n_agents} finite rows of (east, north, up) "
+                f"m/s, got shape {setpoints.shape}"
+            )
+        safety = self.mission.safety
+        stop_crashed = self.mission.episode.end_on_collision
+        visible = self._active.copy()
+        active = self._active.copy()
+        collided = np.zeros(self.n_agents, dtype=bool)
+        for _ in range(self._substeps):
+            moved = dynamics.step(state, setpoints, self._dt, safety.max_accel, safety.max_speed)
+            moved = self._constrain(moved)
+            if not active.all():
+                moved = PointMassState(
+                    np.where(active[:, None], moved.positions, state.positions),
+                    np.where(active[:, None], moved.velocities, 0.0),
+                )
+            state = moved
+            hit = self._colliding(state.positions, active)
+            if hit.any():
+                collided |= hit
+                if stop_crashed:
+                    active &= ~hit
+                    state = PointMassState(
+                        state.positions, np.where(hit[:, None], 0.0, state.velocities)
+                    )
+        self._state = state
+        self._active = active
+        self._readings = self._read(state, collided, visible)
+        return self._readings
+
+    def _constrain(self, state: PointMassState) -> PointMassState:
+        """Area walls (the bounding box, also for a polygon area) and the altitude band."""
+        band = self.mission.area.altitude
+        en = np.clip(state.positions[:, :2], self._lower[0, :2], self._upper[0, :2])
+        ground = self._map.terrain.height(en)
+        # The buffers only carry this sub-step's bounds into clip_to_bounds.
+        self._lower[:, 2] = ground + band.min
+        self._upper[:, 2] = ground + band.max
+        return dynamics.clip_to_bounds(state, self._lower, self._upper)
+
+    def _colliding(self, positions: FloatArray, active: BoolArray) -> BoolArray:
+        """(n,) active UAVs whose clearance to a tower or another active UAV is <= uav_radius."""
+        r_uav = self.mission.swarm.uav_radius
+        hit = np.zeros(self.n_agents, dtype=bool)
+        towers = self._map.towers
+        if towers.count:
+            dist2 = cdist(positions[:, :2], towers.centres, "sqeuclidean")
+            hit |= (dist2 <= (towers.radius + r_uav) ** 2).any(axis=1)
+        idx = np.flatnonzero(active)
+        if idx.size > 1:
+            sub = positions[idx]
+            close = cdist(sub, sub, "sqeuclidean") <= (2.0 * r_uav) ** 2
+            hit[idx] |= close.sum(axis=1) > 1  # every UAV is "close" to itself
+        result: BoolArray = hit & active
+        return result
+
+    def _nearest(
+        self, positions: FloatArray, visible: BoolArray
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Offset to, clearance of and is-UAV flag of each UAV's nearest visible object."""
+        n = self.n_agents
+        clearance = np.full(n, np.inf)
+        offset = np.zeros((n, 3))
+        is_uav = np.zeros(n, dtype=bool)
+        idx = np.flatnonzero(visible)
+        if idx.size > 1:
+            sub = positions[idx]
+            delta = sub[None, :, :] - sub[:, None, :]  # [a, b]: from a to b
+            dist = row_norms(delta)
+            np.fill_diagonal(dist, np.inf)
+            nearest = dist.argmin(axis=1)
+            rows = np.arange(idx.size)
+            d = dist[rows, nearest]
+            clear = d - self.mission.swarm.uav_radius
+            clearance[idx] = clear
+            offset[idx] = delta[rows, nearest] * (clear / np.maximum(d, 1e-12))[:, None]
+            is_uav[idx] = True
+        towers = self._map.towers
+        if towers.count:
+            delta_t = towers.centres[None, :, :] - positions[:, None, :2]
+            dist_t = row_norms(delta_t)
+            nearest = dist_t.argmin(axis=1)
+            rows = np.arange(n)
+            d = dist_t[rows, nearest]
+            clear = d - towers.radius
+            closer = clear < clearance
+            clearance = np.where(closer, clear, clearance)
+            toward = delta_t[rows, nearest] * (clear / np.maximum(d, 1e-12))[:, None]
+            offset[closer, :2] = toward[closer]
+            offset[closer, 2] = 0.0
+            is_uav &= ~closer
+        return offset, clearance, is_uav
+
+    def _read(self, state: PointMassState, collided: BoolArray, visible: BoolArray) -> Readings:
+        """Readings of the current state; rows of UAVs out before the last step are kept."""
+        positions = state.positions
+        gas = self._sensors.read(self._map.plume, positions, self._noise_rng)
+        nearest_offset, nearest_clearance, nearest_is_uav = self._nearest(positions, visible)
+        to_sources = self._map.sources[None, :, :] - positions[:, None, :]
+        distances = row_norms(to_sources)
+        which = distances.argmin(axis=1)
+        rows = np.arange(self.n_agents)
+        fresh = {
+            "positions": positions,
+            "velocities": state.velocities,
+            "gas": gas,
+            "nearest_offset": nearest_offset,
+            "nearest_clearance": nearest_clearance,
+            "nearest_is_uav": nearest_is_uav,
+            "collided": collided,
+            "source_offset": to_sources[rows, which],
+            "source_distance": distances[rows, which],
+        }
+        previous = self._readings
+        if previous is not None and not visible.all():
+            out = ~visible
+            for name, value in fresh.items():
+                kept = value.copy()
+                kept[out] = getattr(previous, name)[out]
+                fresh[name] = kept
+        return Readings(sensor_offsets=self._offsets, active=self._active.copy(), **fresh)

@@ -1,0 +1,207 @@
+"""Aggregation strategies against hand-computed values, and their input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fedserver import IncompatibleUpdate, NamedArrays, aggregate, fedavg, median, trimmed_mean
+
+
+def _model(value: float, dtype: type = np.float32) -> NamedArrays:
+    return {
+        "actor.0.weight": np.full((2, 3), value, dtype=dtype),
+        "actor.0.bias": np.full(2, value, dtype=dtype),
+    }
+
+
+def test_fedavg_is_the_experience_weighted_mean() -> None:
+    updates = [(_model(0.0), 1.0), (_model(4.0), 3.0)]
+
+    out = fedavg(updates)
+
+    # 0.25 * 0 + 0.75 * 4
+    np.testing.assert_array_equal(out["actor.0.weight"], np.full((2, 3), 3.0, np.float32))
+    np.testing.assert_array_equal(out["actor.0.bias"], np.full(2, 3.0, np.float32))
+    assert out["actor.0.weight"].dtype == np.float32
+
+
+def test_fedavg_with_equal_weights_is_the_plain_mean() -> None:
+    a = {"w": np.array([1.0, 2.0, 3.0], np.float32)}
+    b = {"w": np.array([3.0, -2.0, 0.0], np.float32)}
+
+    out = fedavg([(a, 5.0), (b, 5.0)])
+
+    np.testing.assert_array_equal(out["w"], np.array([2.0, 0.0, 1.5], np.float32))
+
+
+def test_fedavg_depends_on_weight_ratios_only() -> None:
+    rng = np.random.default_rng(0)
+    models = [{"w": rng.normal(size=8).astype(np.float32)} for _ in range(3)]
+
+    small = fedavg(list(zip(models, [1.0, 2.0, 3.0], strict=True)))
+    large = fedavg(list(zip(models, [100.0, 200.0, 300.0], strict=True)))
+
+    np.testing.assert_allclose(small["w"], large["w"], rtol=1e-6)
+
+
+def test_fedavg_is_not_the_papers_plain_sum() -> None:
+    # Eq. 1 of the paper writes W_G = Σ W_i; three identical clients would triple the model.
+    model = _model(0.5)
+    updates = [(model, 1.0)] * 3
+
+    out = fedavg(updates)
+
+    np.testing.assert_array_equal(out["actor.0.weight"], model["actor.0.weight"])
+    plain_sum = sum(m["actor.0.weight"] for m, _ in updates)
+    assert not np.allclose(out["actor.0.weight"], plain_sum)
+
+
+def test_fedavg_keeps_the_input_dtype_and_accumulates_in_float64() -> None:
+    updates = [({"w": np.array([1e8], np.float32)}, 1.0)] + [
+        ({"w": np.array([1.0], np.float32)}, 1.0)
+    ] * 3
+
+    out = fedavg(updates)
+
+    assert out["w"].dtype == np.float32
+    np.testing.assert_array_equal(out["w"], np.float32((1e8 + 3.0) / 4))
+
+
+def _with_outlier() -> list[tuple[NamedArrays, float]]:
+    honest = [(_model(v), 1.0) for v in (0.9, 1.0, 1.0, 1.1)]
+    return [*honest, (_model(1e6), 1.0)]
+
+
+def test_median_ignores_one_outlier() -> None:
+    out = median(_with_outlier())
+
+    np.testing.assert_array_equal(out["actor.0.weight"], np.full((2, 3), 1.0, np.float32))
+
+
+def test_median_of_an_even_count_averages_the_middle_two() -> None:
+    updates = [({"w": np.array([v], np.float32)}, w) for v, w in ((1, 100), (2, 1), (4, 1), (9, 1))]
+
+    assert median(updates)["w"][0] == 3.0
+
+
+def test_trimmed_mean_ignores_one_outlier() -> None:
+    out = trimmed_mean(_with_outlier(), trim_ratio=0.2)  # floor(0.2 * 5) = 1 from each end
+
+    np.testing.assert_allclose(out["actor.0.bias"], np.full(2, (1.0 + 1.0 + 1.1) / 3), rtol=1e-6)
+    assert fedavg(_with_outlier())["actor.0.bias"][0] > 1e5  # the mean does not
+
+
+def test_trimmed_mean_is_coordinate_wise() -> None:
+    updates = [
+        ({"w": np.array([0.0, 10.0], np.float32)}, 1.0),
+        ({"w": np.array([1.0, 20.0], np.float32)}, 1.0),
+        ({"w": np.array([2.0, -50.0], np.float32)}, 1.0),
+        ({"w": np.array([100.0, 30.0], np.float32)}, 1.0),
+    ]
+
+    out = trimmed_mean(updates, trim_ratio=0.25)  # drops one low and one high per coordinate
+
+    np.testing.assert_array_equal(out["w"], np.array([1.5, 15.0], np.float32))
+
+
+def test_trimmed_mean_with_zero_ratio_is_the_plain_mean() -> None:
+    updates = [(_model(v), 1.0) for v in (1.0, 2.0, 6.0)]
+
+    out = trimmed_mean(updates, trim_ratio=0.0)
+
+    np.testing.assert_array_equal(out["actor.0.bias"], np.full(2, 3.0, np.float32))
+
+
+def test_trimmed_mean_trim_count_survives_float_rounding() -> None:
+    # 0.3 * 10 is 3.0000000000000004: three are dropped from each end, not more.
+    updates = [({"w": np.array([float(v)], np.float32)}, 1.0) for v in range(10)]
+
+    out = trimmed_mean(updates, trim_ratio=0.3)
+
+    assert out["w"][0] == 4.5  # mean of 3, 4, 5, 6
+
+
+@pytest.mark.parametrize("ratio", [-0.1, 0.5, 0.7, float("nan")])
+def test_trimmed_mean_rejects_bad_ratio(ratio: float) -> None:
+    with pytest.raises(ValueError, match=r"trim_ratio must be in"):
+        trimmed_mean([(_model(1.0), 1.0)], trim_ratio=ratio)
+
+
+@pytest.mark.parametrize("name", ["fedavg", "median", "trimmed_mean"])
+def test_aggregate_dispatches_by_name(name: str) -> None:
+    updates = [(_model(v), w) for v, w in ((1.0, 1.0), (2.0, 1.0), (3.0, 1.0))]
+
+    out = aggregate(name, updates, trim_ratio=0.34)
+
+    np.testing.assert_array_equal(out["actor.0.bias"], np.full(2, 2.0, np.float32))
+
+
+def test_aggregate_passes_trim_ratio_to_trimmed_mean() -> None:
+    updates = [({"w": np.array([v], np.float32)}, 1.0) for v in (0.0, 1.0, 2.0, 9.0)]
+
+    assert aggregate("trimmed_mean", updates, trim_ratio=0.0)["w"][0] == 3.0
+    assert aggregate("trimmed_mean", updates, trim_ratio=0.25)["w"][0] == 1.5
+
+
+def test_aggregate_rejects_unknown_name() -> None:
+    with pytest.raises(ValueError, match=r"unknown strategy 'krum'"):
+        aggregate("krum", [(_model(1.0), 1.0)])
+
+
+@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean"])
+def test_empty_updates_are_rejected(strategy: str) -> None:
+    with pytest.raises(ValueError, match=r"empty list of updates"):
+        aggregate(strategy, [])
+
+
+@pytest.mark.parametrize("weight", [-1.0, float("nan"), float("inf")])
+def test_bad_weight_is_rejected(weight: float) -> None:
+    with pytest.raises(ValueError, match=r"update 1: weight must be finite and non-negative"):
+        fedavg([(_model(1.0), 1.0), (_model(2.0), weight)])
+
+
+def test_zero_total_weight_is_rejected_by_fedavg() -> None:
+    with pytest.raises(ValueError, match=r"positive total weight"):
+        fedavg([(_model(1.0), 0.0), (_model(2.0), 0.0)])
+
+
+def test_zero_weight_client_does_not_count() -> None:
+    out = fedavg([(_model(1.0), 2.0), (_model(50.0), 0.0)])
+
+    np.testing.assert_array_equal(out["actor.0.bias"], np.full(2, 1.0, np.float32))
+
+
+@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean"])
+def test_mismatched_shape_names_the_tensor(strategy: str) -> None:
+    bad = _model(1.0)
+    bad["actor.0.bias"] = np.zeros(3, np.float32)
+
+    with pytest.raises(IncompatibleUpdate, match=r"update 1 .*'actor.0.bias' has shape \(3,\)"):
+        aggregate(strategy, [(_model(1.0), 1.0), (bad, 1.0)])
+
+
+def test_mismatched_name_names_the_tensor() -> None:
+    bad = _model(1.0)
+    bad["critic.0.bias"] = bad.pop("actor.0.bias")
+
+    with pytest.raises(IncompatibleUpdate, match=r"'actor.0.bias' is missing"):
+        fedavg([(_model(1.0), 1.0), (bad, 1.0)])
+
+
+def test_non_finite_update_is_rejected() -> None:
+    bad = _model(1.0)
+    bad["actor.0.weight"][0, 0] = np.nan
+
+    with pytest.raises(IncompatibleUpdate, match=r"update 0 .*non-finite"):
+        median([(bad, 1.0), (_model(1.0), 1.0)])
+
+
+def test_inputs_are_not_modified() -> None:
+    a, b = _model(1.0), _model(3.0)
+
+    fedavg([(a, 1.0), (b, 1.0)])
+    trimmed_mean([(a, 1.0), (b, 1.0)], 0.0)
+
+    np.testing.assert_array_equal(a["actor.0.bias"], np.full(2, 1.0, np.float32))
+    np.testing.assert_array_equal(b["actor.0.bias"], np.full(2, 3.0, np.float32))
