@@ -26,7 +26,7 @@ from companion.plots import plot_final_positions, plot_scores
 from companion.policy import ActorCritic
 from companion.train import make_policy, train
 from companion.weights import CheckpointError, load_checkpoint
-from missions import Mission, MissionError, load_mission
+from missions import Mission, MissionError, load_mission, parse_value
 
 DEFAULT_MISSION = "paper_gas_search"
 
@@ -62,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--separation", action="store_true", help="turn the separation rule on")
     t.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
+    _add_set(t)
     t.add_argument("--out", type=Path, required=True, help="output folder")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
@@ -77,6 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--sample", action="store_true", help="sample actions (default: greedy)")
     e.add_argument("--arrival", choices=("onboard", "truth"), default="onboard")
     e.add_argument("--separation", action="store_true")
+    _add_set(e)
     e.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     e.set_defaults(func=_cmd_evaluate)
 
@@ -95,8 +97,28 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_set(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a mission field, e.g. --set sensors.noise_variance=0.3 (YAML value)",
+    )
+
+
+def _overrides(pairs: Sequence[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for pair in pairs:
+        field, sep, value = pair.partition("=")
+        if not sep or not field:
+            raise ValueError(f"--set expects FIELD=VALUE, got {pair!r}")
+        out[field.strip()] = parse_value(value)
+    return out
+
+
 def _mission(args: argparse.Namespace, state: str | None = None) -> Mission:
-    overrides: dict[str, object] = {}
+    overrides: dict[str, object] = _overrides(getattr(args, "set", []))
     if state is not None:
         overrides["learning.state"] = state
     if getattr(args, "separation", False):

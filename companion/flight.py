@@ -17,7 +17,7 @@ import numpy as np
 
 from companion.actions import STAY, velocity_setpoints
 from companion.perception import PerceptionConfig, build_state, onboard_arrived, reward
-from companion.safety import separation_filter
+from companion.safety import obstacle_filter, separation_filter
 from missions import Mission
 from sim_vehicle import Readings, Swarm, sensor_offsets
 
@@ -103,7 +103,19 @@ class Flight:
         ep = self.mission.episode
         live = self.live
         actions = np.where(live, np.asarray(policy_actions, dtype=np.int64), STAY)
-        if self.mission.safety.separation_rule:
+        safety = self.mission.safety
+        if safety.obstacle_rule:
+            actions = obstacle_filter(
+                actions,
+                self.readings.velocities,
+                self.readings.nearest_offset,
+                self.readings.nearest_clearance,
+                ep.speed,
+                ep.decision_period,
+                safety.max_accel,
+                self.mission.swarm.uav_radius + safety.obstacle_margin,
+            )
+        if safety.separation_rule:
             actions = separation_filter(
                 self.readings.positions,
                 actions,

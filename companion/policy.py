@@ -40,17 +40,19 @@ class StackedMLP(nn.Module):
         n_layers = len(sizes) - 1
         for i, (fan_in, fan_out) in enumerate(itertools.pairwise(sizes)):
             gain = out_gain if i == n_layers - 1 else float(np.sqrt(2.0))
-            w = torch.empty(n_models, fan_out, fan_in)
+            # Stored (n, in, out) so that x @ w needs no transpose and the weight gradient
+            # comes out contiguous; exported in nn.Linear's (out, in) layout.
+            w = torch.empty(n_models, fan_in, fan_out)
             for m in range(n_models):
                 # Orthogonal init per model (CleanRL's layer_init), from the passed generator.
-                w[m] = _orthogonal(fan_out, fan_in, gain, generator)
+                w[m] = _orthogonal(fan_out, fan_in, gain, generator).T
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n_models, 1, fan_out)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, x, w.transpose(1, 2))
+            x = torch.baddbmm(b, x, w)
             if i < last:
                 x = torch.tanh(x)
         return x
@@ -137,7 +139,7 @@ class ActorCritic(nn.Module):
         out: NamedArrays = {}
         for name, t in self._named_stacks():
             arr = t.detach()[agent]
-            out[name] = (arr.squeeze(0) if name.endswith(".bias") else arr).numpy().copy()
+            out[name] = (arr.squeeze(0) if name.endswith(".bias") else arr.T).numpy().copy()
         return out
 
     @torch.no_grad()
@@ -154,12 +156,13 @@ class ActorCritic(nn.Module):
         for name, t in stacks.items():
             arr = torch.as_tensor(np.asarray(weights[name], dtype=np.float32))
             target = t[agent]
-            expected = target.shape[1:] if name.endswith(".bias") else target.shape
+            is_bias = name.endswith(".bias")
+            expected = target.shape[1:] if is_bias else target.T.shape
             if tuple(arr.shape) != tuple(expected):
                 raise ValueError(
                     f"{name}: expected shape {tuple(expected)}, got {tuple(arr.shape)}"
                 )
-            target.copy_(arr.reshape(target.shape))
+            target.copy_(arr.reshape(target.shape) if is_bias else arr.T)
 
     def n_parameters_per_agent(self) -> int:
         return sum(int(t[0].numel()) for _, t in self._named_stacks())

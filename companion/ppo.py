@@ -288,7 +288,9 @@ class PPO:
         # Sum over models of each model's mean loss: the models' gradients stay independent
         # and each is scaled exactly as if it trained alone.
         loss = ((per_sample * maskf).sum(dim=1) / denom).sum()
-        self.optimizer.zero_grad(set_to_none=False)
+        # set_to_none: backward then writes fresh gradients instead of adding into zeroed
+        # ones, which saves two passes over every weight (the step is memory-bound).
+        self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm is not None:
             self._clip_per_model(cfg.max_grad_norm)
@@ -311,7 +313,7 @@ class PPO:
                 grads = [p.grad for p in group if p.grad is not None]
                 sq = torch.zeros(self.policy.n_agents)
                 for g in grads:
-                    sq += g.pow(2).flatten(1).sum(dim=1)
+                    sq += torch.linalg.vector_norm(g.flatten(1), dim=1).square()
                 coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
                 if bool((coef < 1.0).any()):
                     for g in grads:

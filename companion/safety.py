@@ -1,9 +1,15 @@
 """Safety rules between the policy and the autopilot that the offline trainer also applies.
 
-The separation rule (a mission setting, ``safety.separation_rule``): a move that would bring
-a UAV within ``min_separation`` of another UAV's predicted position is replaced by the safe
-move best aligned with it, or by stay when no move is safe. It matters most for UAVs that
-converge on the source, where the ones that arrived first hold.
+Both are mission settings, off by default (the paper has neither):
+
+- the separation rule (``safety.separation_rule``): a move that would bring a UAV within
+  ``min_separation`` of another UAV's predicted position is replaced. It matters most for
+  UAVs that converge on the source, where the ones that arrived first hold.
+- the obstacle rule (``safety.obstacle_rule``): a move whose end point would come within
+  ``uav_radius + obstacle_margin`` (horizontally) of the nearest ranged object's surface
+  point is replaced.
+
+A replaced move becomes the safe move best aligned with it, or stay when no move is safe.
 """
 
 from __future__ import annotations
@@ -41,12 +47,74 @@ def separation_filter(
     others = active[None, :] & ~np.eye(n, dtype=bool)  # (n, n)
     unsafe_pair = (gap_after < min_separation) & (gap_after < gap_now[:, None, :])
     unsafe = np.any(unsafe_pair & others[:, None, :], axis=2)  # (n, 27)
+    return _replace_unsafe(actions, unsafe & active[:, None])
+
+
+def obstacle_filter(
+    actions: np.ndarray,
+    velocities: np.ndarray,
+    nearest_offset: np.ndarray,
+    nearest_clearance: np.ndarray,
+    speed: float,
+    horizon_s: float,
+    max_accel: float,
+    keep_clear: float,
+) -> np.ndarray:
+    """Actions (n,) with moves toward the nearest ranged object replaced.
+
+    The object is taken as its nearest surface point (``nearest_offset`` from the UAV). Each
+    candidate move is flown ahead as the point mass would fly it from its current velocity
+    (``velocities`` (n, 3), acceleration-limited), so momentum toward the object counts; a
+    move is unsafe when that path comes within ``keep_clear`` of the point horizontally
+    (towers cannot be overflown) and closer to it than the UAV is now.
+    """
+    actions = np.asarray(actions, dtype=np.int64)
+    near = np.isfinite(nearest_clearance)
+    if not near.any():
+        return actions
+    path = predicted_paths(np.asarray(velocities), speed, horizon_s, max_accel)  # (n,27,s,3)
+    offset_h = np.where(near[:, None], np.asarray(nearest_offset)[:, :2], 0.0)  # (n, 2)
+    gaps = np.linalg.norm(offset_h[:, None, None, :] - path[..., :2], axis=-1)  # (n, 27, s)
+    closest = gaps.min(axis=2)
+    gap_now = np.linalg.norm(offset_h, axis=-1)[:, None]
+    unsafe = (closest < keep_clear) & (closest < gap_now) & near[:, None]
+    return _replace_unsafe(actions, unsafe)
+
+
+def predicted_paths(
+    velocities: np.ndarray, speed: float, horizon_s: float, max_accel: float, samples: int = 4
+) -> np.ndarray:
+    """Displacements (n, 27, samples, 3) of every action over the next ``horizon_s``.
+
+    Velocity moves toward the action's setpoint at ``max_accel`` and then holds it, as the
+    simulator's point mass (and, roughly, a multicopter's velocity controller) does.
+    """
+    v0 = velocities[:, None, :]  # (n, 1, 3)
+    target = (DIRECTIONS * speed)[None, :, :]  # (1, 27, 3)
+    dv = target - v0
+    dv_norm = np.linalg.norm(dv, axis=-1, keepdims=True)  # (n, 27, 1)
+    t_reach = dv_norm / max_accel
+    accel = np.divide(dv, dv_norm, out=np.zeros_like(dv), where=dv_norm > 0) * max_accel
+    t = (np.arange(1, samples + 1) / samples * horizon_s)[None, None, :, None]  # (1,1,s,1)
+    tr = t_reach[:, :, None, :]
+    ramp = np.minimum(t, tr)
+    return (
+        v0[:, :, None, :] * ramp
+        + 0.5 * accel[:, :, None, :] * ramp**2
+        + target[:, :, None, :] * np.maximum(t - tr, 0.0)
+    )
+
+
+def _replace_unsafe(actions: np.ndarray, unsafe: np.ndarray) -> np.ndarray:
+    """Each unsafe chosen action -> the safe action best aligned with it (or stay)."""
+    n = actions.shape[0]
+    unsafe = unsafe.copy()
     unsafe[:, STAY] = False
     chosen_unsafe = unsafe[np.arange(n), actions]
     if not chosen_unsafe.any():
         return actions
     alignment = DIRECTIONS @ DIRECTIONS.T  # (27, 27)
     score = np.where(unsafe, -np.inf, alignment[actions])
-    score[:, STAY] = np.where(unsafe[:, STAY], -np.inf, 0.0)
+    score[:, STAY] = 0.0
     replacement = np.argmax(score, axis=1)
-    return np.where(chosen_unsafe & active, replacement, actions)
+    return np.where(chosen_unsafe, replacement, actions)

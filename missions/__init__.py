@@ -3,7 +3,20 @@
 Exceptions: :class:`MissionError` (a ``ValueError``) for every problem with a mission file.
 """
 
-from missions.loader import MissionError, bundled_missions, load_mission, mission_from_dict
+from missions.loader import (
+    MissionError,
+    bundled_missions,
+    load_mission,
+    mission_from_dict,
+    parse_value,
+)
 from missions.schema import Mission
 
-__all__ = ["Mission", "MissionError", "bundled_missions", "load_mission", "mission_from_dict"]
+__all__ = [
+    "Mission",
+    "MissionError",
+    "bundled_missions",
+    "load_mission",
+    "mission_from_dict",
+    "parse_value",
+]

@@ -110,6 +110,11 @@ def mission_from_dict(data: dict[str, Any], source: str = "<mission>") -> Missio
         raise MissionError(source, field or "(top level)", message) from None
 
 
+def parse_value(text: str) -> Any:
+    """One YAML value as a mission file would read it (``3e-4`` is a number)."""
+    return yaml.load(text, Loader=_MissionYamlLoader)
+
+
 class _MissionYamlLoader(yaml.SafeLoader):
     """SafeLoader that rejects duplicate keys and reads ``3e-4`` as a number.
 

@@ -371,6 +371,11 @@ class Safety(_Section):
     separation_rule: bool = False
     """When on, a move that would bring a UAV within min_separation of another is replaced
     by the nearest safe move (or stay)."""
+    obstacle_rule: bool = False
+    """When on, a move that would come within uav_radius + obstacle_margin of the nearest
+    ranged object (horizontally) is replaced by the nearest safe move (or stay)."""
+    obstacle_margin: NonNegFloat = 1.0
+    """Clearance the obstacle rule keeps beyond the UAV's radius, metres."""
 
 
 class Mission(_Section):

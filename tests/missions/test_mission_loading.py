@@ -31,6 +31,7 @@ def test_public_names_are_what_all_says() -> None:
         "bundled_missions",
         "load_mission",
         "mission_from_dict",
+        "parse_value",
     }
 
 

@@ -1,0 +1,73 @@
+"""The separation rule keeps UAVs apart and leaves safe moves alone."""
+
+import numpy as np
+
+from companion.actions import DIRECTIONS, STAY, best_direction
+from companion.safety import obstacle_filter, predicted_paths, separation_filter
+
+EAST = int(best_direction(np.array([[1.0, 0, 0]]))[0])
+WEST = int(best_direction(np.array([[-1.0, 0, 0]]))[0])
+
+
+def test_head_on_moves_are_replaced_and_gap_kept():
+    pos = np.array([[0.0, 0, 10], [3.0, 0, 10]])
+    out = separation_filter(pos, np.array([EAST, WEST]), 1.0, 1.0, 2.0, np.ones(2, bool))
+    after = pos + DIRECTIONS[out]
+    assert np.linalg.norm(after[0] - after[1]) >= 2.0 - 1e-9
+    assert not np.array_equal(out, [EAST, WEST])
+
+
+def test_safe_moves_and_crashed_neighbours_are_left_alone():
+    pos = np.array([[0.0, 0, 10], [20.0, 0, 10]])
+    actions = np.array([EAST, WEST])
+    np.testing.assert_array_equal(
+        separation_filter(pos, actions, 1.0, 1.0, 2.0, np.ones(2, bool)), actions
+    )
+    close = np.array([[0.0, 0, 10], [1.5, 0, 10]])
+    inactive = np.array([True, False])  # the neighbour crashed: it is not kept clear of
+    out = separation_filter(close, np.array([EAST, STAY]), 1.0, 1.0, 2.0, inactive)
+    assert out[0] == EAST
+
+
+def test_moves_that_open_a_gap_are_allowed_when_already_too_close():
+    pos = np.array([[0.0, 0, 10], [1.0, 0, 10]])
+    out = separation_filter(pos, np.array([WEST, STAY]), 1.0, 1.0, 2.0, np.ones(2, bool))
+    assert out[0] == WEST
+
+
+def test_obstacle_rule_counts_momentum_toward_a_tower():
+    # A UAV 2 m from a tower's surface, flying at it at 2 m/s: a sideways move would still
+    # carry it within the keep-clear distance (acceleration-limited), so it is replaced.
+    north = int(best_direction(np.array([[0, 1.0, 0]]))[0])
+    offset = np.array([[2.0, 0.0, 0.0]])  # nearest surface point 2 m east
+    vel = np.array([[2.0, 0.0, 0.0]])
+    paths = predicted_paths(vel, 2.0, 1.0, 3.0)[0]
+    closest = np.linalg.norm(paths[:, :, :2] - offset[0, :2], axis=2).min(axis=1)
+    assert closest[north] < 1.5  # momentum: the sideways move is not safe
+    out = obstacle_filter(np.array([north]), vel, offset, np.array([2.0]), 2.0, 1.0, 3.0, 1.5)
+    assert out[0] != north
+    assert closest[out[0]] >= 1.5 or out[0] == STAY
+    # Far from anything, nothing changes.
+    far = obstacle_filter(
+        np.array([EAST]), vel, np.array([[30.0, 0, 0]]), np.array([30.0]), 2.0, 1.0, 3.0, 1.5
+    )
+    assert far[0] == EAST
+
+
+def test_predicted_paths_follow_the_point_mass():
+    from companion.actions import velocity_setpoints
+    from missions import load_mission
+    from sim_vehicle import Swarm
+
+    mission = load_mission("quick", {"world.obstacles.count": 0})
+    swarm = Swarm(mission, np.random.default_rng(0), n_agents=1)
+    swarm.reset()
+    start = swarm.readings()
+    swarm.step(velocity_setpoints(np.array([WEST]), 2.0))  # build up a velocity first
+    before = swarm.readings()
+    swarm.step(velocity_setpoints(np.array([EAST]), 2.0))
+    after = swarm.readings()
+    predicted = predicted_paths(before.velocities, 2.0, 1.0, mission.safety.max_accel)
+    moved = after.positions[0] - before.positions[0]
+    np.testing.assert_allclose(predicted[0, EAST, -1, :2], moved[:2], atol=0.15)
+    assert start is not None
