@@ -10,7 +10,9 @@ in FRL, 1 for the centralized learner) and B the samples each model trains on. S
 model must not learn from (steps after its UAV arrived, crashed or was held by the safety
 layer) carry ``valid = False`` and are left out of its losses; a model with no valid sample
 in a minibatch is not moved by that optimizer step (its weights and Adam moments are put
-back), exactly as if it had skipped the step.
+back), as if it had skipped the step. One difference from separate optimizers remains:
+Adam's step count is shared, so a model that skipped steps gets the bias correction of one
+that did not, which matters only in Adam's first thousand or so steps.
 """
 
 from __future__ import annotations
@@ -213,6 +215,7 @@ class PPO:
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.learning_rate, eps=1e-5, fused=True)
         self.generator = torch.Generator().manual_seed(seed)
         self.n_updates = 0
+        self._absent = torch.zeros(policy.n_agents, dtype=torch.bool)
 
     def update(self, batch: Batch) -> dict[str, float]:
         """``epochs`` passes of minibatch steps over the batch; returns diagnostics."""
@@ -230,6 +233,11 @@ class PPO:
             "clipfrac": [],
         }
         rows = torch.arange(m).unsqueeze(1)
+        # A model with no valid sample at all (its UAV arrived or crashed before this
+        # horizon) is saved once and put back at the end, not around every step.
+        absent = n_valid == 0
+        saved_absent = self._save_rows(absent) if bool(absent.any()) else None
+        self._absent = absent
         for _ in range(cfg.epochs):
             # Each model shuffles its own valid samples and deals them round-robin to the
             # minibatches, so every minibatch gets some when the model has enough of them.
@@ -242,6 +250,8 @@ class PPO:
                 cols = order[:, j::n_minibatches]
                 mask = slot_valid[:, j::n_minibatches]
                 self._step(batch, rows, cols, mask, stats)
+        if saved_absent is not None:
+            self._restore_rows(absent, saved_absent)
         self.n_updates += 1
         out = {k: float(np.mean(v)) for k, v in stats.items() if v}
         valid = batch.valid
@@ -294,10 +304,11 @@ class PPO:
         loss.backward()
         if cfg.max_grad_norm is not None:
             self._clip_per_model(cfg.max_grad_norm)
-        saved = self._save_rows(idle) if bool(idle.any()) else None
+        idle_present = idle & ~self._absent
+        saved = self._save_rows(idle_present) if bool(idle_present.any()) else None
         self.optimizer.step()
         if saved is not None:
-            self._restore_rows(idle, saved)
+            self._restore_rows(idle_present, saved)
         with torch.no_grad():
             n = float(count.sum())
             stats["policy_loss"].append(float((pg * maskf).sum()) / n)

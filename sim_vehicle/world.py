@@ -101,11 +101,19 @@ def inside_area(mission: Mission, en: npt.ArrayLike, margin: float = 0.0) -> Boo
 
 
 def _draw_source_en(mission: Mission, rng: np.random.Generator) -> FloatArray:
-    """(2,) a source position uniform in the area, max(5, 0.15 extent) in from each edge."""
+    """(2,) a source position uniform in the area, far enough in from each edge.
+
+    As in the paper's Fig. 3 the source lies towards the middle: far enough from the edges
+    that the swarm's start ring (min_source_distance + spacing, inside the geofence margin)
+    fits around it, at least max(5, 0.15 extent), and at most 0.45 extent.
+    """
     (e0, e1), (n0, n1) = mission.area.bounds
+    ring = (
+        mission.swarm.min_source_distance + mission.swarm.spacing + mission.safety.geofence_margin
+    )
     lows, highs = [], []
     for lo, hi in ((e0, e1), (n0, n1)):
-        margin = min(max(5.0, 0.15 * (hi - lo)), 0.49 * (hi - lo))
+        margin = min(max(5.0, 0.15 * (hi - lo), ring), 0.45 * (hi - lo))
         lows.append(lo + margin)
         highs.append(hi - margin)
     for _ in range(100):
@@ -166,6 +174,12 @@ def _draw_towers(mission: Mission, sources_en: FloatArray, rng: np.random.Genera
     )
 
 
+ARRIVAL_RADIUS_FRACTION = 0.9
+"""The automatic on-board arrival level is the plume's median concentration at this share of
+the success threshold from the source: a little inside it, so that noise rarely declares a
+UAV that is still outside."""
+
+
 def generate_map(mission: Mission, rng: np.random.Generator) -> MapState:
     """A new map: hills, sources (fixed or drawn), towers, plume and sensor noise level.
 
@@ -190,7 +204,7 @@ def generate_map(mission: Mission, rng: np.random.Generator) -> MapState:
     offsets = sensor_offsets(mission.sensors)
     level = mission.episode.arrival_concentration
     if level == "auto":
-        radius = 0.8 * mission.episode.success_threshold
+        radius = ARRIVAL_RADIUS_FRACTION * mission.episode.success_threshold
         level = min(arrival_concentration(plume, src, radius) for src in sources)
     return MapState(
         terrain=terrain,

@@ -89,8 +89,8 @@ def test_noise_and_arrival_levels_follow_the_mission() -> None:
     auto = generate_map(mission(), np.random.default_rng(0))
     fixed = generate_map(mission(episode__arrival_concentration=0.5), np.random.default_rng(0))
 
-    # Isotropic plume: the level 0.8 * 3 m from the source is exp(-2.4 / 15).
-    assert auto.arrival_concentration == pytest.approx(math.exp(-2.4 / 15.0))
+    # Isotropic plume: the level 0.9 * 3 m from the source is exp(-2.7 / 15).
+    assert auto.arrival_concentration == pytest.approx(math.exp(-2.7 / 15.0))
     assert fixed.arrival_concentration == 0.5
     assert auto.noise_std > 0
     assert (
