@@ -89,7 +89,12 @@ def _parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="train FRL on the default mission, evaluate, plot")
     d.add_argument("--mission", default=DEFAULT_MISSION)
-    d.add_argument("--episodes", type=int, default=600)
+    d.add_argument("--episodes", type=int, default=500)
+    d.add_argument(
+        "--no-safety",
+        action="store_true",
+        help="fly without the separation and obstacle rules (the paper has neither)",
+    )
     d.add_argument("--eval-episodes", type=int, default=50)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
@@ -229,9 +234,16 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     _positive("episodes", args.episodes)
-    mission = load_mission(args.mission)
+    safety = (
+        {} if args.no_safety else {"safety.separation_rule": True, "safety.obstacle_rule": True}
+    )
+    mission = load_mission(args.mission, safety)
     out: Path = args.out
-    print(f"1/3 federated training on {mission.name} ({mission.swarm.n_uavs} UAVs)")
+    rules = "off" if args.no_safety else "on"
+    print(
+        f"1/3 federated training on {mission.name} ({mission.swarm.n_uavs} UAVs, "
+        f"{args.episodes} episodes, {mission.learning.state} state, safety rules {rules})"
+    )
     result = train(mission, mode="frl", episodes=args.episodes, seed=args.seed, out_dir=out)
     print(
         f"    {result.env_steps} agent-steps in {result.wall_time_s:.0f} s -> {result.model_path}"
