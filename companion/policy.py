@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -48,14 +49,78 @@ class StackedMLP(nn.Module):
                 w[m] = _orthogonal(fan_out, fan_in, gain, generator).T
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n_models, 1, fan_out)))
+        self.deferred: list[tuple[int, torch.Tensor, torch.Tensor]] | None = None
+        """When a list, backward leaves weight gradients to :meth:`write_grads` and records
+        each layer's (index, input, output gradient) here instead."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, x, w)
+            if self.deferred is None or not torch.is_grad_enabled():
+                x = torch.baddbmm(b, x, w)
+            else:
+                x = _DeferredLinear.apply(x, w, b, (self.deferred, i))
             if i < last:
                 x = torch.tanh(x)
         return x
+
+    @torch.no_grad()
+    def deferred_sq_norms(self) -> torch.Tensor:
+        """(n_models,) squared norm of every model's whole gradient, from the records.
+
+        For W = X^T D with X (b, in) and D (b, out), ||W||^2 = sum((X X^T) * (D D^T)):
+        a (b, b) product per model instead of a pass over every weight.
+        """
+        sq = torch.zeros(self.n_models)
+        for _, x, dy in self.deferred or []:
+            gram = torch.bmm(x, x.transpose(1, 2)) * torch.bmm(dy, dy.transpose(1, 2))
+            sq += gram.sum(dim=(1, 2)) + dy.sum(dim=1).square().sum(dim=1)
+        return sq
+
+    @torch.no_grad()
+    def write_grads(self, scale: torch.Tensor | None = None) -> None:
+        """Write every parameter's .grad from the records, times ``scale`` (n_models,)."""
+        for i, x, dy in self.deferred or []:
+            if scale is not None:
+                dy = dy * scale.view(-1, 1, 1)
+            w, b = self.weights[i], self.biases[i]
+            if w.grad is None:
+                w.grad = torch.empty_like(w)
+                b.grad = torch.empty_like(b)
+            assert b.grad is not None  # allocated together with w.grad just above
+            torch.bmm(x.transpose(1, 2), dy, out=w.grad)
+            torch.sum(dy, dim=1, keepdim=True, out=b.grad)
+        if self.deferred is not None:
+            self.deferred.clear()
+
+
+class _DeferredLinear(torch.autograd.Function):
+    """x @ w + b whose backward passes the input gradient on and records (x, dy).
+
+    The optimizer step is memory-bound; writing the weight gradients once, into buffers
+    that persist, after the per-model clip coefficient is known, saves a norm pass, a
+    scaling pass and a fresh allocation of every gradient per step.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        x: torch.Tensor,
+        w: torch.Tensor,
+        b: torch.Tensor,
+        record: tuple[list[tuple[int, torch.Tensor, torch.Tensor]], int],
+    ) -> torch.Tensor:
+        ctx.save_for_backward(x, w)
+        ctx.record = record
+        return torch.baddbmm(b, x, w)
+
+    @staticmethod
+    def backward(ctx: Any, dy: torch.Tensor) -> tuple[torch.Tensor | None, None, None, None]:
+        x, w = ctx.saved_tensors
+        records, index = ctx.record
+        records.append((index, x.detach(), dy.detach()))
+        dx = torch.bmm(dy, w.transpose(1, 2)) if ctx.needs_input_grad[0] else None
+        return dx, None, None, None
 
 
 def _orthogonal(rows: int, cols: int, gain: float, generator: torch.Generator) -> torch.Tensor:

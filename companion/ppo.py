@@ -146,8 +146,8 @@ class RolloutBuffer:
     def reset(self) -> None:
         self.pos = 0
 
-    def batch(self, last_values: np.ndarray, cfg: PPOConfig) -> Batch:
-        """GAE over the stored steps, laid out per agent: (n, T, ...)."""
+    def batch(self, last_values: np.ndarray, cfg: PPOConfig, n_models: int | None = None) -> Batch:
+        """GAE over the stored steps, laid out per model (see :func:`per_model_batch`)."""
         t = self.pos
         adv, ret = compute_gae(
             self.rewards[:t],
@@ -166,6 +166,7 @@ class RolloutBuffer:
             adv,
             ret,
             self.valid[:t],
+            n_models,
         )
 
 
@@ -210,8 +211,11 @@ class PPO:
         self.cfg = cfg
         self.params = list(policy.parameters())
         # Gradient norms are clipped per model and per network: the critic's gradients
-        # (returns reach ~1/(1-γ)) must not shrink the actor's step.
-        self.clip_groups = [list(policy.actor.parameters()), list(policy.critic.parameters())]
+        # (returns reach ~1/(1-γ)) must not shrink the actor's step. The networks record
+        # what backward needs and write their gradients once the clip is known.
+        self.networks = [policy.actor, policy.critic]
+        for net in self.networks:
+            net.deferred = []
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.learning_rate, eps=1e-5, fused=True)
         self.generator = torch.Generator().manual_seed(seed)
         self.n_updates = 0
@@ -298,12 +302,13 @@ class PPO:
         # Sum over models of each model's mean loss: the models' gradients stay independent
         # and each is scaled exactly as if it trained alone.
         loss = ((per_sample * maskf).sum(dim=1) / denom).sum()
-        # set_to_none: backward then writes fresh gradients instead of adding into zeroed
-        # ones, which saves two passes over every weight (the step is memory-bound).
-        self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if cfg.max_grad_norm is not None:
-            self._clip_per_model(cfg.max_grad_norm)
+        for net in self.networks:
+            scale = None
+            if cfg.max_grad_norm is not None:
+                norm = net.deferred_sq_norms().sqrt()
+                scale = (cfg.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
+            net.write_grads(scale)
         idle_present = idle & ~self._absent
         saved = self._save_rows(idle_present) if bool(idle_present.any()) else None
         self.optimizer.step()
@@ -317,18 +322,6 @@ class PPO:
             stats["approx_kl"].append(float((((ratio - 1) - log_ratio) * maskf).sum()) / n)
             clipped = ((ratio - 1.0).abs() > cfg.clip_coef).float()
             stats["clipfrac"].append(float((clipped * maskf).sum()) / n)
-
-    def _clip_per_model(self, max_norm: float) -> None:
-        with torch.no_grad():
-            for group in self.clip_groups:
-                grads = [p.grad for p in group if p.grad is not None]
-                sq = torch.zeros(self.policy.n_agents)
-                for g in grads:
-                    sq += torch.linalg.vector_norm(g.flatten(1), dim=1).square()
-                coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
-                if bool((coef < 1.0).any()):
-                    for g in grads:
-                        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
 
     def _save_rows(self, idle: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
         saved = []

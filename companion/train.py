@@ -28,7 +28,7 @@ from tqdm import tqdm
 from companion.actions import N_ACTIONS
 from companion.flight import Flight
 from companion.policy import ActorCritic
-from companion.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae, per_model_batch
+from companion.ppo import PPO, PPOConfig, RolloutBuffer
 from companion.weights import model_nbytes, save_checkpoint
 from fedserver.channel import SimulatedChannel
 from missions import Mission
@@ -179,7 +179,7 @@ def train(
                     learner.update(buffer.batch(policy.values(obs), cfg))
                     buffer.reset()
             if shared:
-                bytes_up += _central_round(buffer, policy, learner, cfg, obs_dim)
+                bytes_up += _central_round(buffer, learner, cfg, obs_dim)
                 bytes_down += model_bytes
                 global_weights = policy.get_weights(0)
             elif channel is not None and (episode + 1) % mission.federation.round_period == 0:
@@ -227,34 +227,15 @@ def _federate(
 
 def _central_round(
     buffer: RolloutBuffer,
-    policy: ActorCritic,
     learner: PPO,
     cfg: PPOConfig,
     obs_dim: int,
 ) -> np.ndarray:
     """Ship the flight's raw trajectories to the server and train the shared model there."""
-    t = buffer.pos
-    valid = buffer.valid[:t]
-    adv, ret = compute_gae(
-        buffer.rewards[:t],
-        buffer.values[:t],
-        buffer.dones[:t],
-        np.zeros(buffer.n_agents),
-        cfg.gamma,
-        cfg.gae_lambda,
-        buffer.truncation_values[:t],
-    )
-    batch = per_model_batch(
-        buffer.obs[:t],
-        buffer.actions[:t],
-        buffer.logprobs[:t],
-        buffer.values[:t],
-        adv,
-        ret,
-        valid,
-        n_models=1,
-    )
-    learner.update(batch)
+    valid = buffer.valid[: buffer.pos]
+    # Every trajectory of the flight has ended (arrival, crash or the time limit), so no
+    # value past the last step is needed.
+    learner.update(buffer.batch(np.zeros(buffer.n_agents), cfg, n_models=1))
     buffer.reset()
     # Raw data per step: the state, the action, the reward and the done flag, float32 each.
     return valid.sum(axis=0).astype(np.int64) * (obs_dim + 3) * 4

@@ -88,3 +88,26 @@ def test_weights_round_trip_and_shape_errors():
         policy.set_weights(0, bad)
     with pytest.raises(ValueError, match="missing"):
         policy.set_weights(0, {k: v for k, v in w.items() if k != "actor.0.weight"})
+
+
+def test_deferred_gradients_equal_autograd_and_norms_are_exact():
+    torch.manual_seed(0)
+    policy = ActorCritic(3, 6, 27, (16, 8), (16,), seed=2)
+    x = torch.randn(3, 5, 6)
+    target = torch.randn(3, 5, 27)
+
+    def loss_of(p):
+        return ((p.actor(x) - target) ** 2).sum()
+
+    loss_of(policy).backward()  # plain autograd
+    plain = [w.grad.clone() for w in policy.actor.parameters()]
+    for w in policy.actor.parameters():
+        w.grad = None
+    policy.actor.deferred = []
+    loss_of(policy).backward()
+    sq = policy.actor.deferred_sq_norms()
+    policy.actor.write_grads()
+    for want, w in zip(plain, policy.actor.parameters(), strict=True):
+        torch.testing.assert_close(w.grad, want)
+    per_model = sum(g.flatten(1).pow(2).sum(dim=1) for g in plain)
+    torch.testing.assert_close(sq, per_model)
