@@ -8,8 +8,8 @@ of the paper mission to both sides). Each row is measured side by side in one ru
 
 With minibatch 5, every environment step costs almost one optimizer step over all 279k
 weights of every agent, so the trainer is bound by memory traffic: the script measures
-this machine's copy bandwidth and prints the bound that follows from the bytes one
-optimizer step must move.
+this machine's copy bandwidth and prints the bound that follows from the bytes each
+agent-step must move (its decision, and 4/5 of an optimizer step).
 
     python bench/train_throughput.py [--agents 1 4 16 64] [--updates 3] [--json]
 """
@@ -31,10 +31,19 @@ from companion.ppo import PPO, PPOConfig, RolloutBuffer
 from companion.ppo_reference import PerAgentLoop
 
 OBS_DIM, N_ACTIONS, HIDDEN = 16, 27, (256, 256, 256)
-# Bytes one optimizer step moves per weight: forward reads it (4); backward reads it and
-# writes its gradient (8); the per-model clip reads the gradient (4); fused Adam reads the
-# weight, gradient and both moments and writes the weight and moments (28).
-BYTES_PER_WEIGHT_STEP = 44
+# Bytes one optimizer step moves per float32 weight: the forward pass reads it (4); backward
+# reads it for the input gradient and writes its gradient once (8; the per-model clip comes
+# from Gram matrices, not a pass over the gradient); fused Adam reads the weight, gradient
+# and both moments and writes the weight and moments (28).
+BYTES_PER_WEIGHT_OPT_STEP = 40
+# Every environment step also reads every weight once for the policy's decision.
+BYTES_PER_WEIGHT_DECISION = 4
+
+
+def bytes_per_weight_per_agent_step(cfg: PPOConfig) -> float:
+    """Memory traffic per weight per environment step: a decision, and epochs/minibatch of
+    an optimizer step (each sample is seen ``epochs`` times, ``minibatch`` at a time)."""
+    return BYTES_PER_WEIGHT_DECISION + BYTES_PER_WEIGHT_OPT_STEP * cfg.epochs / cfg.minibatch_size
 
 
 def copy_bandwidth(n_bytes: int = 256 * 2**20, repeats: int = 5) -> float:
@@ -82,7 +91,13 @@ def run(
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, nargs="+", default=[1, 4, 16, 64])
-    p.add_argument("--updates", type=int, default=3, help="horizons timed per row")
+    p.add_argument("--updates", type=int, default=3, help="horizons timed per measurement")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="measurements per side, interleaved; the best of each is reported",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--with-env", action="store_true", help="step the real simulator too")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -99,29 +114,35 @@ def main() -> int:
         gen = torch.Generator().manual_seed(0)
         env_b = _env(n) if args.with_env else None
         env_l = _env(n) if args.with_env else None
-        rate_b = run(
-            functools.partial(batched.act, generator=gen),
-            batched.values,
-            learner.update,
-            n,
-            cfg,
-            horizon,
-            args.updates,
-            env_b,
-        )
-        rate_l = run(
-            functools.partial(loop.act, generator=gen),
-            loop.values,
-            loop.update,
-            n,
-            cfg,
-            horizon,
-            args.updates,
-            env_l,
-        )
+        rates_b, rates_l = [], []
+        for _ in range(args.repeats):  # interleaved, so a burst of load hits both sides
+            rates_b.append(
+                run(
+                    functools.partial(batched.act, generator=gen),
+                    batched.values,
+                    learner.update,
+                    n,
+                    cfg,
+                    horizon,
+                    args.updates,
+                    env_b,
+                )
+            )
+            rates_l.append(
+                run(
+                    functools.partial(loop.act, generator=gen),
+                    loop.values,
+                    loop.update,
+                    n,
+                    cfg,
+                    horizon,
+                    args.updates,
+                    env_l,
+                )
+            )
+        rate_b, rate_l = max(rates_b), max(rates_l)
         weights = batched.n_parameters_per_agent() * n
-        steps_per_opt = n * cfg.minibatch_size / cfg.epochs
-        bound = bandwidth / (BYTES_PER_WEIGHT_STEP * weights) * steps_per_opt
+        bound = bandwidth / (bytes_per_weight_per_agent_step(cfg) * weights) * n
         rows.append(
             {
                 "agents": n,
@@ -145,15 +166,16 @@ def main() -> int:
         "threads": args.threads,
         "with_env": args.with_env,
         "copy_bandwidth_gb_s": round(bandwidth / 1e9, 2),
-        "bytes_per_weight_per_optimizer_step": BYTES_PER_WEIGHT_STEP,
+        "bytes_per_weight_per_agent_step": bytes_per_weight_per_agent_step(cfg),
         "rows": rows,
     }
     if args.json:
         print(json.dumps(result))
     else:
         print(
-            f"bound: {BYTES_PER_WEIGHT_STEP} B per weight per optimizer step at the measured "
-            f"copy bandwidth {bandwidth / 1e9:.1f} GB/s"
+            f"bound: {bytes_per_weight_per_agent_step(cfg):.0f} B per weight per agent-step "
+            f"(a decision and {cfg.epochs}/{cfg.minibatch_size} of an optimizer step) at the "
+            f"measured copy bandwidth {bandwidth / 1e9:.1f} GB/s"
         )
     return 0
 
