@@ -141,6 +141,11 @@ class Flight:
         self.score += rewards
         terminated = live & (arrived_now | collided)
         over = self.t >= ep.max_steps or not bool(self.live.any())
+        if over and self.t < ep.max_steps:
+            # The paper's episodes have a fixed length; ours end once no UAV is searching.
+            # The score counts the holding steps that remain, each paid as stay-at-target.
+            holding = self.declared & ~self.crashed
+            self.score += np.where(holding, self.cfg.arrival_reward * (ep.max_steps - self.t), 0)
         return StepOutcome(
             actions=actions,
             live=live,
