@@ -288,7 +288,7 @@ class Episode(_Section):
     """th_succ: a UAV within this 3D distance of the source has arrived, metres."""
     arrival_concentration: PositiveFloat | Literal["auto"] = "auto"
     """On-board arrival test: mean sensed concentration at or above this declares arrival;
-    auto = the plume model's median concentration at 0.9 th_succ from the source."""
+    auto = the plume model's highest concentration at 0.9 th_succ from the source."""
     end_on_collision: bool = True
     """A UAV that collides is out for the rest of the episode (crashed)."""
 

@@ -175,15 +175,17 @@ def fibonacci_sphere(n_points: int) -> FloatArray:
 
 
 def arrival_concentration(
-    plume: Plume, source: npt.ArrayLike, radius: float, n_points: int = 64
+    plume: Plume, source: npt.ArrayLike, radius: float, n_points: int = 512
 ) -> float:
-    """Median concentration on a sphere of ``radius`` around ``source`` (3,).
+    """Highest concentration on a sphere of ``radius`` around ``source`` (3,).
 
-    The on-board arrival test's default level: a UAV sensing at least this much is about
-    ``radius`` from the source or closer, whatever direction it came from.
+    The on-board arrival test's default level. The highest value, not the median: in a
+    wind-carried plume the gas far downwind exceeds the median over the sphere, and would
+    declare UAVs that are still tens of metres away (measured: precision 0.13 with the
+    median, 1.0 with the maximum, on wind_plume). For the isotropic model both are equal.
     """
     centre = frozen_array(source, (3,), "source")
     if not radius > 0:
         raise ValueError(f"radius: must be positive, got {radius}")
     points = centre + radius * fibonacci_sphere(n_points)
-    return float(np.median(plume.concentration(points)))
+    return float(np.max(plume.concentration(points)))

@@ -175,7 +175,7 @@ def _draw_towers(mission: Mission, sources_en: FloatArray, rng: np.random.Genera
 
 
 ARRIVAL_RADIUS_FRACTION = 0.9
-"""The automatic on-board arrival level is the plume's median concentration at this share of
+"""The automatic on-board arrival level is the plume's highest concentration at this share of
 the success threshold from the source: a little inside it, so that noise rarely declares a
 UAV that is still outside."""
 

@@ -1,7 +1,7 @@
 # The paper's area with a wind-driven Gaussian plume in place of the isotropic field: the
 # gas is carried east, so UAVs upwind of the leak sense little and must find the plume.
 name: wind_plume
-description: Gas-source search in a Gaussian plume carried by a 2 m/s easterly wind.
+description: Gas-source search in a Gaussian plume carried east by a 2 m/s wind.
 area:
   box: {east: [-50.0, 50.0], north: [-50.0, 50.0]}
   altitude: {min: 5.0, max: 40.0}

@@ -132,7 +132,7 @@ def test_plume_rejects_mismatched_strengths() -> None:
         IsotropicPlume(SOURCE, np.array([1.0, 2.0]), 10.0)
 
 
-def test_arrival_concentration_is_the_median_level_at_the_radius() -> None:
+def test_arrival_concentration_is_the_highest_level_at_the_radius() -> None:
     iso = IsotropicPlume(SOURCE, np.array([1.0]), length_scale=15.0)
     plume = gaussian((2.0, 0.0))
     directions = np.random.default_rng(2).normal(size=(4000, 3))
@@ -141,6 +141,10 @@ def test_arrival_concentration_is_the_median_level_at_the_radius() -> None:
     level = arrival_concentration(plume, SOURCE[0], 2.4)
 
     assert arrival_concentration(iso, SOURCE[0], 2.4) == pytest.approx(math.exp(-2.4 / 15.0))
-    above = plume.concentration(SOURCE[0] + 2.4 * directions) >= level
-    assert above.mean() == pytest.approx(0.5, abs=0.05)
+    on_sphere = plume.concentration(SOURCE[0] + 2.4 * directions)
+    assert on_sphere.max() <= level * 1.02  # nothing on the sphere reaches above it
+    assert np.median(on_sphere) < 0.9 * level  # well above the typical value there
+    # Far downwind the plume stays below the level, so it never declares arrival there.
+    downwind = SOURCE[0] + np.array([[x, 0.0, 0.0] for x in (5.0, 10.0, 20.0, 40.0)])
+    assert (plume.concentration(downwind) < level).all()
     assert level < plume.concentration(SOURCE)[0]
