@@ -86,7 +86,6 @@ class Flight:
         self.crashed = np.zeros(n, dtype=bool)
         self.collisions = np.zeros(n, dtype=np.int64)
         self.reached_step = np.full(n, -1, dtype=np.int64)
-        self.declared_step = np.full(n, -1, dtype=np.int64)
         self.declared_true = np.zeros(n, dtype=bool)
         self.score = np.zeros(n, dtype=np.float64)
         self._note_reached()
@@ -145,7 +144,8 @@ class Flight:
             # The paper's episodes have a fixed length; ours end once no UAV is searching.
             # The score counts the holding steps that remain, each paid as stay-at-target.
             holding = self.declared & ~self.crashed
-            self.score += np.where(holding, self.cfg.arrival_reward * (ep.max_steps - self.t), 0)
+            remaining = ep.max_steps - self.t
+            self.score += np.where(holding, self.cfg.arrival_reward * remaining, 0.0)
         return StepOutcome(
             actions=actions,
             live=live,
@@ -171,7 +171,6 @@ class Flight:
             test = onboard_arrived(self.readings.gas, self.cfg)
         newly = test & ~self.declared & ~self.crashed
         self.declared |= newly
-        self.declared_step[newly] = self.t
         self.declared_true[newly] = self._within()[newly]
 
     def success(self) -> np.ndarray:

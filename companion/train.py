@@ -232,13 +232,13 @@ def _central_round(
     obs_dim: int,
 ) -> np.ndarray:
     """Ship the flight's raw trajectories to the server and train the shared model there."""
-    valid = buffer.valid[: buffer.pos]
+    # Raw data per step: the state, the action, the reward and the done flag, float32 each.
+    steps_flown = buffer.valid[: buffer.pos].sum(axis=0).astype(np.int64)
     # Every trajectory of the flight has ended (arrival, crash or the time limit), so no
     # value past the last step is needed.
     learner.update(buffer.batch(np.zeros(buffer.n_agents), cfg, n_models=1))
     buffer.reset()
-    # Raw data per step: the state, the action, the reward and the done flag, float32 each.
-    return valid.sum(axis=0).astype(np.int64) * (obs_dim + 3) * 4
+    return steps_flown * (obs_dim + 3) * 4
 
 
 def _write_episode(
