@@ -1,0 +1,104 @@
+"""``sim-vehicle``: serve a mission's simulated UAVs over MAVLink, as SITL instances would.
+
+    sim-vehicle --mission quick -n 3 --flavour ardupilot --speedup 5
+
+prints the port plan, then runs until interrupted (or for ``--duration`` wall seconds).
+Errors are one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from missions import MissionError, load_mission
+from sim_vehicle.mavlink import MavlinkServer, PortPlan
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
+    try:
+        mission = load_mission(args.mission)
+        ports = PortPlan(
+            tcp_base=args.base_port,
+            udp_client_base=args.udp_port,
+            udp_server_base=args.udp_server_port,
+        )
+        server = MavlinkServer(
+            mission,
+            n_vehicles=args.n,
+            flavour=args.flavour,
+            speedup=args.speedup,
+            physics_rate=args.physics_rate,
+            ports=ports,
+            seed=args.seed,
+        )
+        asyncio.run(_serve(server, args.duration))
+    except (MissionError, ValueError, OSError) as exc:
+        message = " ".join(str(exc).split())
+        print(f"sim-vehicle: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+async def _serve(server: MavlinkServer, duration: float | None) -> None:
+    n = len(server.vehicles)
+
+    def ready() -> None:
+        print(
+            f"sim-vehicle: {n} {server.flavour} vehicle(s) of mission {server.mission.name!r}, "
+            f"physics {1 / server.dt:g} Hz x speedup {server.speedup:g}",
+            flush=True,
+        )
+        print(server.ports.describe(n), flush=True)
+
+    serving = asyncio.create_task(server.serve(ready))
+    if duration is None:
+        await serving
+        return
+    with contextlib.suppress(asyncio.TimeoutError):
+        await asyncio.wait_for(asyncio.shield(serving), duration)
+    server.stop()
+    await serving
+
+
+def _port(text: str) -> int | None:
+    """A port number, or ``off`` for no such endpoint."""
+    if text.lower() == "off":
+        return None
+    value = int(text)
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port 1..65535 or off, got {text}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-vehicle", description=__doc__.split("\n")[0])
+    p.add_argument("--mission", required=True, help="bundled mission name or YAML path")
+    p.add_argument("-n", type=int, default=None, help="vehicles (default: the mission's swarm)")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="ardupilot")
+    p.add_argument("--speedup", type=float, default=1.0, help="vehicle time / wall time")
+    p.add_argument("--physics-rate", type=float, default=50.0, help="physics steps per second")
+    p.add_argument(
+        "--base-port", type=_port, default=5760, help="TCP server of vehicle i: P + 10 i (or off)"
+    )
+    p.add_argument(
+        "--udp-port", type=_port, default=14540, help="vehicle i sends UDP to P + i (or off)"
+    )
+    p.add_argument(
+        "--udp-server-port",
+        type=_port,
+        default=14640,
+        help="vehicle i answers UDP on P + i (or off)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the world (map, homes)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("-v", "--verbose", action="store_true", help="log bad input and events")
+    return p

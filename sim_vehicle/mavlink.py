@@ -1,0 +1,495 @@
+"""MAVLink endpoints for n simulated vehicles of one shared world, stepped by one clock.
+
+One asyncio loop runs everything: the physics clock (fixed rate, real time times the
+speedup), a TCP server per vehicle (ArduPilot SITL style, several clients at once), a UDP
+endpoint that sends to a listening client (PX4 SITL style) and a UDP endpoint that answers
+whoever talks to it. Every link has its own pymavlink parser; frames that are garbage,
+corrupt, MAVLink 1 or for another system are counted and dropped, and nothing a client
+sends can stop the clock. The port plan is in docs/sim_vehicle.md.
+
+``MavlinkServer.start()`` runs it on a background thread (tests, notebooks);
+``MavlinkServer.serve()`` runs it in the caller's loop (the command line).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import cast
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from missions import Mission
+from sim_vehicle import dynamics
+from sim_vehicle._arrays import FloatArray
+from sim_vehicle.autopilot import Autopilot, AutopilotConfig, Flavour, Message
+from sim_vehicle.dynamics import PointMassState
+from sim_vehicle.swarm import Swarm
+
+__all__ = ["LinkCounters", "MavlinkServer", "PortPlan", "SimWorld"]
+
+log = logging.getLogger(__name__)
+
+MAVLINK2_MAGIC = 0xFD
+TCP_BUFFER_LIMIT = 1 << 20
+"""Bytes queued to a TCP client that does not read before its frames are dropped."""
+MAX_UDP_PEERS = 8
+"""Peers a UDP endpoint remembers; the oldest is forgotten first."""
+LOG_PERIOD = 5.0
+"""Seconds between two log lines about bad input on one vehicle."""
+
+
+@dataclass(frozen=True)
+class PortPlan:
+    """Where vehicle i (0-based) listens and sends; ``None`` turns an endpoint off."""
+
+    tcp_base: int | None = 5760
+    """TCP server of vehicle i at tcp_base + tcp_stride * i (ArduPilot SITL: 5760 + 10 i)."""
+    tcp_stride: int = 10
+    udp_client_base: int | None = 14540
+    """Vehicle i sends to host:udp_client_base + i (PX4 SITL: 14540 + i; client udpin)."""
+    udp_server_base: int | None = 14640
+    """Vehicle i listens on udp_server_base + i and answers whoever sends to it (udpout)."""
+    host: str = "127.0.0.1"
+
+    def tcp(self, i: int) -> int | None:
+        return None if self.tcp_base is None else self.tcp_base + self.tcp_stride * i
+
+    def udp_client(self, i: int) -> int | None:
+        return None if self.udp_client_base is None else self.udp_client_base + i
+
+    def udp_server(self, i: int) -> int | None:
+        return None if self.udp_server_base is None else self.udp_server_base + i
+
+    def check(self, n: int) -> None:
+        """Raise ValueError, naming the field, if n vehicles' ports clash or do not exist."""
+        seen: dict[tuple[str, int], str] = {}
+        for i in range(n):
+            for name, proto, port in (
+                ("tcp_base", "tcp", self.tcp(i)),
+                ("udp_client_base", "udp", self.udp_client(i)),
+                ("udp_server_base", "udp", self.udp_server(i)),
+            ):
+                if port is None:
+                    continue
+                if not 1 <= port <= 65535:
+                    raise ValueError(f"{name}: vehicle {i} would get port {port}, not 1..65535")
+                if (proto, port) in seen:
+                    raise ValueError(
+                        f"{name}: vehicle {i} would get {proto} port {port}, already the "
+                        f"{seen[proto, port]}; choose other base ports"
+                    )
+                seen[proto, port] = f"{name} port of vehicle {i}"
+
+    def describe(self, n: int) -> str:
+        """The plan as printed on start: one line per vehicle."""
+        lines = []
+        for i in range(n):
+            parts = [f"vehicle {i} (sysid {i + 1}):"]
+            if (tcp := self.tcp(i)) is not None:
+                parts.append(f"tcp server {self.host}:{tcp}")
+            if (out := self.udp_client(i)) is not None:
+                parts.append(f"udp to {self.host}:{out} (client udpin)")
+            if (srv := self.udp_server(i)) is not None:
+                parts.append(f"udp server {self.host}:{srv} (client udpout)")
+            lines.append("  ".join(parts))
+        return "\n".join(lines)
+
+
+@dataclass
+class LinkCounters:
+    """Per-vehicle input accounting (summed over its links)."""
+
+    frames: int = 0
+    """Good MAVLink 2 frames handed to the autopilot."""
+    bad_data: int = 0
+    """Garbage, truncated or corrupt input (pymavlink BAD_DATA or parser errors)."""
+    mavlink1: int = 0
+    """MAVLink 1 frames (dropped: the simulator speaks MAVLink 2 only)."""
+    handler_errors: int = 0
+    """Messages whose handling raised (logged, dropped)."""
+    dropped_out: int = 0
+    """Frames not sent because a TCP client stopped reading."""
+    clients: int = 0
+    """TCP clients connected now."""
+
+
+class SimWorld:
+    """The swarm's map and start positions, flown at the physics rate with a ground floor.
+
+    Unlike ``Swarm.step`` (a whole decision period inside the altitude band), vehicles here
+    stand on the terrain until they take off; the band's top is the ceiling.
+    """
+
+    def __init__(self, mission: Mission, n_vehicles: int, rng: np.random.Generator) -> None:
+        self.mission = mission
+        self.swarm = Swarm(mission, rng, n_vehicles)
+        readings = self.swarm.reset()
+        starts = readings.positions.copy()
+        starts[:, 2] = self.ground(starts)
+        self.homes: FloatArray = starts.copy()
+        self.state = PointMassState(starts, np.zeros_like(starts))
+        (e0, e1), (n0, n1) = mission.area.bounds
+        self._en_low = np.array([e0, n0])
+        self._en_high = np.array([e1, n1])
+
+    @property
+    def n_vehicles(self) -> int:
+        return self.swarm.n_agents
+
+    def ground(self, positions: FloatArray) -> FloatArray:
+        """(n,) terrain height under (n, 3) ENU positions."""
+        heights: FloatArray = self.swarm.map.terrain.height(positions[:, :2])
+        return heights
+
+    def step(self, vel_setpoints_enu: FloatArray, dt: float) -> None:
+        """Advance ``dt`` seconds toward (n, 3) ENU velocity setpoints."""
+        safety = self.mission.safety
+        moved = dynamics.step(self.state, vel_setpoints_enu, dt, safety.max_accel, safety.max_speed)
+        en = np.clip(moved.positions[:, :2], self._en_low, self._en_high)
+        ground = self.ground(moved.positions)
+        lower = np.column_stack([np.broadcast_to(self._en_low, en.shape), ground])
+        upper = np.column_stack(
+            [np.broadcast_to(self._en_high, en.shape), ground + self.mission.area.altitude.max]
+        )
+        self.state = dynamics.clip_to_bounds(moved, lower, upper)
+
+
+class _Link:
+    """One way to reach a client: a TCP connection or a UDP peer, with its own parser."""
+
+    def __init__(self, send: Callable[[bytes], None], name: str) -> None:
+        self.send_bytes = send
+        self.name = name
+        self.parser = _new_parser()
+
+
+def _new_parser() -> mavlink.MAVLink:
+    parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
+    parser.robust_parsing = True
+    return parser
+
+
+@dataclass
+class _Vehicle:
+    index: int
+    autopilot: Autopilot
+    counters: LinkCounters = field(default_factory=LinkCounters)
+    links: list[_Link] = field(default_factory=list)
+    last_log: float = -LOG_PERIOD
+
+
+class _UdpEndpoint(asyncio.DatagramProtocol):
+    """A UDP socket of one vehicle: fixed peers (PX4 style) plus peers learned by listening."""
+
+    def __init__(self, server: MavlinkServer, vehicle: _Vehicle, fixed: tuple[str, int] | None):
+        self.server = server
+        self.vehicle = vehicle
+        self.fixed = fixed
+        self.transport: asyncio.DatagramTransport | None = None
+        self.peers: dict[tuple[str, int], _Link] = {}
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # asyncio hands a datagram endpoint a DatagramTransport.
+        self.transport = cast(asyncio.DatagramTransport, transport)
+        if self.fixed is not None:
+            self._peer(self.fixed)
+
+    def _peer(self, addr: tuple[str, int]) -> _Link:
+        link = self.peers.get(addr)
+        if link is None:
+            if len(self.peers) >= MAX_UDP_PEERS:
+                oldest = next(a for a in self.peers if a != self.fixed)
+                self.vehicle.links.remove(self.peers.pop(oldest))
+            link = _Link(lambda data: self._sendto(data, addr), f"udp {addr[0]}:{addr[1]}")
+            self.peers[addr] = link
+            self.vehicle.links.append(link)
+        return link
+
+    def _sendto(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self.transport is not None:
+            self.transport.sendto(data, addr)
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.server._receive(self.vehicle, self._peer(addr[:2]), data)
+
+    def error_received(self, exc: Exception) -> None:
+        # An ICMP "port unreachable" from a client not listening yet: normal for UDP.
+        log.debug("vehicle %d udp: %s", self.vehicle.index, exc)
+
+
+class MavlinkServer:
+    """n MAVLink vehicles of one mission's world behind TCP and UDP endpoints."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        n_vehicles: int | None = None,
+        flavour: Flavour = "ardupilot",
+        speedup: float = 1.0,
+        physics_rate: float = 50.0,
+        ports: PortPlan | None = None,
+        seed: int = 0,
+    ) -> None:
+        n = mission.swarm.n_uavs if n_vehicles is None else n_vehicles
+        if not 1 <= n <= 254:
+            raise ValueError(f"n_vehicles: expected 1..254 (one MAVLink system id each), got {n}")
+        if not speedup > 0:
+            raise ValueError(f"speedup: expected > 0, got {speedup}")
+        if not physics_rate > 0:
+            raise ValueError(f"physics_rate: expected > 0 Hz, got {physics_rate}")
+        self.ports = ports if ports is not None else PortPlan()
+        self.ports.check(n)
+        self.mission = mission
+        self.flavour: Flavour = flavour
+        self.speedup = speedup
+        self.dt = 1.0 / physics_rate
+        self.world = SimWorld(mission, n, np.random.default_rng(seed))
+        origin = mission.area.origin
+        self.vehicles = []
+        for i, home in enumerate(self.world.homes):
+            config = AutopilotConfig(
+                system_id=i + 1,
+                flavour=flavour,
+                origin=(origin.lat, origin.lon, origin.alt),
+                home_enu=(float(home[0]), float(home[1]), float(home[2])),
+                max_speed=mission.safety.max_speed,
+                max_altitude=mission.area.altitude.max,
+                max_accel=mission.safety.max_accel,
+            )
+            self.vehicles.append(_Vehicle(i, Autopilot(config)))
+        self.now = 0.0
+        """Vehicle-clock seconds since start."""
+        self.late_ticks = 0
+        """Ticks the clock ran more than a quarter second of wall time late."""
+        self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._closers: list[Callable[[], None]] = []
+        self._client_tasks: set[asyncio.Task[None]] = set()
+        self._writers: set[asyncio.StreamWriter] = set()
+
+    # ---------------------------------------------------------------- running
+
+    def counters(self, i: int) -> LinkCounters:
+        """Input accounting of vehicle i."""
+        return self.vehicles[i].counters
+
+    def autopilot(self, i: int) -> Autopilot:
+        """Vehicle i's autopilot (for inspection; change it only from the server's loop)."""
+        return self.vehicles[i].autopilot
+
+    async def serve(self, ready: Callable[[], None] | None = None) -> None:
+        """Open the endpoints, then run the clock until ``stop()``."""
+        self._loop = asyncio.get_running_loop()
+        self._stop = stop = asyncio.Event()
+        try:
+            await self._open()
+            if ready is not None:
+                ready()
+            await self._clock(stop)
+        finally:
+            for close in self._closers:
+                with contextlib.suppress(Exception):
+                    close()
+            self._closers.clear()
+            for writer in list(self._writers):
+                writer.close()
+            # Closed writers end their readers; a reader that hangs on is cancelled.
+            clients = [task for task in self._client_tasks if not task.done()]
+            if clients:
+                _, pending = await asyncio.wait(clients, timeout=1.0)
+                for task in pending:
+                    task.cancel()
+                await asyncio.gather(*pending, return_exceptions=True)
+            self._client_tasks.clear()
+
+    def start(self, timeout: float = 10.0) -> None:
+        """Run ``serve()`` on a background thread; return once every endpoint is open."""
+        opened = threading.Event()
+        failure: list[BaseException] = []
+
+        def main() -> None:
+            try:
+                asyncio.run(self.serve(opened.set))
+            except BaseException as exc:  # handed to the starting thread
+                failure.append(exc)
+                opened.set()
+
+        self._thread = threading.Thread(target=main, name="sim-vehicle", daemon=True)
+        self._thread.start()
+        if not opened.wait(timeout):
+            raise RuntimeError("MavlinkServer.start: endpoints did not open in time")
+        if failure:
+            raise failure[0]
+
+    def stop(self) -> None:
+        """Stop the clock and close every endpoint (from any thread)."""
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(stop.set)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=10)
+            self._thread = None
+
+    def __enter__(self) -> MavlinkServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    async def _open(self) -> None:
+        loop = asyncio.get_running_loop()
+        host = self.ports.host
+        for vehicle in self.vehicles:
+            i = vehicle.index
+            if (port := self.ports.tcp(i)) is not None:
+                tcp = await asyncio.start_server(
+                    functools.partial(self._tcp_client, vehicle), host, port
+                )
+                self._closers.append(tcp.close)
+            if (port := self.ports.udp_client(i)) is not None:
+                transport, _ = await loop.create_datagram_endpoint(
+                    functools.partial(_UdpEndpoint, self, vehicle, (host, port)),
+                    local_addr=(host, 0),
+                )
+                self._closers.append(transport.close)
+            if (port := self.ports.udp_server(i)) is not None:
+                transport, _ = await loop.create_datagram_endpoint(
+                    functools.partial(_UdpEndpoint, self, vehicle, None), local_addr=(host, port)
+                )
+                self._closers.append(transport.close)
+
+    async def _tcp_client(
+        self, vehicle: _Vehicle, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        peer = writer.get_extra_info("peername")
+
+        def send(data: bytes) -> None:
+            if writer.is_closing():
+                return
+            if writer.transport.get_write_buffer_size() > TCP_BUFFER_LIMIT:
+                vehicle.counters.dropped_out += 1
+                return
+            writer.write(data)
+
+        task = asyncio.current_task()
+        if task is not None:
+            self._client_tasks.add(task)
+            task.add_done_callback(self._client_tasks.discard)
+        link = _Link(send, f"tcp {peer}")
+        vehicle.links.append(link)
+        vehicle.counters.clients += 1
+        self._writers.add(writer)
+        try:
+            while data := await reader.read(4096):
+                self._receive(vehicle, link, data)
+        except (ConnectionError, OSError):
+            pass
+        except asyncio.CancelledError:
+            # Only serve() cancels, when shutting down; asyncio's stream callback in 3.11
+            # would log a cancelled client task as an error.
+            pass
+        finally:
+            vehicle.counters.clients -= 1
+            vehicle.links.remove(link)
+            self._writers.discard(writer)
+            writer.close()
+
+    def _receive(self, vehicle: _Vehicle, link: _Link, data: bytes) -> None:
+        """Parse a chunk from one link and hand its good frames to the autopilot."""
+        counters = vehicle.counters
+        try:
+            messages = link.parser.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink raises on some malformed input even when robust
+            counters.bad_data += 1
+            link.parser = _new_parser()
+            self._log_bad(vehicle, f"parser error on {link.name}: {exc}")
+            return
+        autopilot = vehicle.autopilot
+        for msg in messages:
+            if msg.get_type() == "BAD_DATA":
+                counters.bad_data += 1
+                self._log_bad(vehicle, f"bad data on {link.name}")
+                continue
+            if msg.get_msgbuf()[0] != MAVLINK2_MAGIC:
+                counters.mavlink1 += 1
+                self._log_bad(vehicle, f"MAVLink 1 frame on {link.name}")
+                continue
+            counters.frames += 1
+            try:
+                replies = autopilot.handle(msg, self.now)
+            except Exception as exc:  # one bad message must not take the vehicle down
+                counters.handler_errors += 1
+                log.warning("vehicle %d: %s raised %r", vehicle.index, msg.get_type(), exc)
+                continue
+            for reply in replies:
+                link.send_bytes(reply.pack(autopilot.mav))
+
+    def _log_bad(self, vehicle: _Vehicle, what: str) -> None:
+        wall = time.monotonic()
+        if wall - vehicle.last_log >= LOG_PERIOD:
+            vehicle.last_log = wall
+            c = vehicle.counters
+            log.info(
+                "vehicle %d: %s (so far: %d bad, %d MAVLink 1)",
+                vehicle.index,
+                what,
+                c.bad_data,
+                c.mavlink1,
+            )
+
+    # ------------------------------------------------------------------ clock
+
+    async def _clock(self, stop: asyncio.Event) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.dt / self.speedup
+        self._tick(0.0)
+        deadline = loop.time()
+        while not stop.is_set():
+            deadline += period
+            delay = deadline - loop.time()
+            if delay < -0.25:
+                # Too slow for real time x speedup: let the vehicle clock slow down rather
+                # than run a burst of catch-up ticks that would starve the links.
+                self.late_ticks += 1
+                deadline = loop.time()
+            await asyncio.sleep(max(0.0, delay))
+            if not stop.is_set():
+                self._tick(self.dt)
+
+    def _tick(self, dt: float) -> None:
+        """One physics step: setpoints -> world -> autopilots -> telemetry on every link."""
+        if dt > 0:
+            setpoints = np.stack([v.autopilot.velocity_setpoint_enu for v in self.vehicles])
+            self.world.step(setpoints, dt)
+            self.now += dt
+        state = self.world.state
+        ground = self.world.ground(state.positions)
+        for vehicle in self.vehicles:
+            i = vehicle.index
+            autopilot = vehicle.autopilot
+            autopilot.update(self.now, state.positions[i], state.velocities[i], float(ground[i]))
+            # Like ArduPilot SITL, a vehicle says nothing until someone listens; its events
+            # wait (a few) in the autopilot's outbox.
+            if vehicle.links:
+                self._broadcast(vehicle, autopilot.outbox(self.now))
+
+    def _broadcast(self, vehicle: _Vehicle, messages: list[Message]) -> None:
+        if not messages or not vehicle.links:
+            return
+        mav = vehicle.autopilot.mav
+        for msg in messages:
+            data = msg.pack(mav)
+            for link in vehicle.links:
+                link.send_bytes(data)
