@@ -62,7 +62,6 @@ def test_predicted_paths_follow_the_point_mass():
     mission = load_mission("quick", {"world.obstacles.count": 0})
     swarm = Swarm(mission, np.random.default_rng(0), n_agents=1)
     swarm.reset()
-    start = swarm.readings()
     swarm.step(velocity_setpoints(np.array([WEST]), 2.0))  # build up a velocity first
     before = swarm.readings()
     swarm.step(velocity_setpoints(np.array([EAST]), 2.0))
@@ -70,4 +69,3 @@ def test_predicted_paths_follow_the_point_mass():
     predicted = predicted_paths(before.velocities, 2.0, 1.0, mission.safety.max_accel)
     moved = after.positions[0] - before.positions[0]
     np.testing.assert_allclose(predicted[0, EAST, -1, :2], moved[:2], atol=0.15)
-    assert start is not None
