@@ -37,6 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             physics_rate=args.physics_rate,
             ports=ports,
             seed=args.seed,
+            payload_rate=args.payload_rate,
         )
         asyncio.run(_serve(server, args.duration))
     except (MissionError, ValueError, OSError) as exc:
@@ -54,7 +55,8 @@ async def _serve(server: MavlinkServer, duration: float | None) -> None:
     def ready() -> None:
         print(
             f"sim-vehicle: {n} {server.flavour} vehicle(s) of mission {server.mission.name!r}, "
-            f"physics {1 / server.dt:g} Hz x speedup {server.speedup:g}",
+            f"physics {1 / server.dt:g} Hz x speedup {server.speedup:g}, "
+            f"payload {server.payload_rate:g} Hz",
             flush=True,
         )
         print(server.ports.describe(n), flush=True)
@@ -97,6 +99,12 @@ def _parser() -> argparse.ArgumentParser:
         type=_port,
         default=14640,
         help="vehicle i answers UDP on P + i (or off)",
+    )
+    p.add_argument(
+        "--payload-rate",
+        type=float,
+        default=5.0,
+        help="payload messages (gas, nearest object, neighbours) per second, 0 for none",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the world (map, homes)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")

@@ -31,7 +31,8 @@ from sim_vehicle import dynamics
 from sim_vehicle._arrays import FloatArray
 from sim_vehicle.autopilot import Autopilot, AutopilotConfig, Flavour, Message
 from sim_vehicle.dynamics import PointMassState
-from sim_vehicle.swarm import Swarm
+from sim_vehicle.payload import GeodeticFrame, encode_layout, encode_payload
+from sim_vehicle.swarm import Swarm, nearest_objects
 
 __all__ = ["LinkCounters", "MavlinkServer", "PortPlan", "SimWorld"]
 
@@ -44,6 +45,10 @@ MAX_UDP_PEERS = 8
 """Peers a UDP endpoint remembers; the oldest is forgotten first."""
 LOG_PERIOD = 5.0
 """Seconds between two log lines about bad input on one vehicle."""
+PAYLOAD_RATE = 5.0
+"""Default Hz (vehicle clock) of each vehicle's payload: gas, nearest object, neighbours."""
+LAYOUT_PERIOD = 5.0
+"""Vehicle seconds between two sensor layouts (0.2 Hz); a new link gets one at once."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +144,9 @@ class SimWorld:
         (e0, e1), (n0, n1) = mission.area.bounds
         self._en_low = np.array([e0, n0])
         self._en_high = np.array([e1, n1])
+        # Spawned after the swarm's own streams, so the map and homes of a seed stay as
+        # they were; the payload's noise does not depend on how often it is read.
+        self.noise_rng = rng.spawn(1)[0]
 
     @property
     def n_vehicles(self) -> int:
@@ -161,6 +169,18 @@ class SimWorld:
         )
         self.state = dynamics.clip_to_bounds(moved, lower, upper)
 
+    def sense(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """What every vehicle's payload measures now: gas (n, k), nearest offset (n, 3) and
+        nearest clearance (n,), as in ``Swarm``'s readings (every vehicle is visible)."""
+        positions = self.state.positions
+        swarm = self.swarm
+        gas = swarm.sensors.read(swarm.map.plume, positions, self.noise_rng)
+        visible = np.ones(self.n_vehicles, dtype=bool)
+        offset, clearance, _ = nearest_objects(
+            positions, visible, self.mission.swarm.uav_radius, swarm.map.towers
+        )
+        return gas, offset, clearance
+
 
 class _Link:
     """One way to reach a client: a TCP connection or a UDP peer, with its own parser."""
@@ -169,6 +189,8 @@ class _Link:
         self.send_bytes = send
         self.name = name
         self.parser = _new_parser()
+        self.has_layout = False
+        """Whether this link has been sent the payload's sensor layout."""
 
 
 def _new_parser() -> mavlink.MAVLink:
@@ -238,6 +260,7 @@ class MavlinkServer:
         physics_rate: float = 50.0,
         ports: PortPlan | None = None,
         seed: int = 0,
+        payload_rate: float = PAYLOAD_RATE,
     ) -> None:
         n = mission.swarm.n_uavs if n_vehicles is None else n_vehicles
         if not 1 <= n <= 254:
@@ -246,6 +269,8 @@ class MavlinkServer:
             raise ValueError(f"speedup: expected > 0, got {speedup}")
         if not physics_rate > 0:
             raise ValueError(f"physics_rate: expected > 0 Hz, got {physics_rate}")
+        if not payload_rate >= 0:
+            raise ValueError(f"payload_rate: expected >= 0 Hz (0: off), got {payload_rate}")
         self.ports = ports if ports is not None else PortPlan()
         self.ports.check(n)
         self.mission = mission
@@ -268,6 +293,11 @@ class MavlinkServer:
             self.vehicles.append(_Vehicle(i, Autopilot(config)))
         self.now = 0.0
         """Vehicle-clock seconds since start."""
+        self.payload_rate = payload_rate
+        """Hz (vehicle clock) of the payload messages; 0 sends none."""
+        self.frame = GeodeticFrame(lat=origin.lat, lon=origin.lon, alt=origin.alt)
+        self._next_payload = 0.0
+        self._next_layout = 0.0
         self.late_ticks = 0
         """Ticks the clock ran more than a quarter second of wall time late."""
         self._stop: asyncio.Event | None = None
@@ -484,6 +514,7 @@ class MavlinkServer:
             # wait (a few) in the autopilot's outbox.
             if vehicle.links:
                 self._broadcast(vehicle, autopilot.outbox(self.now))
+        self._payload_tick()
 
     def _broadcast(self, vehicle: _Vehicle, messages: list[Message]) -> None:
         if not messages or not vehicle.links:
@@ -493,3 +524,49 @@ class MavlinkServer:
             data = msg.pack(mav)
             for link in vehicle.links:
                 link.send_bytes(data)
+
+    # ---------------------------------------------------------------- payload
+
+    def _payload_tick(self) -> None:
+        """At ``payload_rate``: every vehicle's payload (docs/payload.md) on all its links."""
+        if self.payload_rate <= 0 or self.now < self._next_payload - 1e-9:
+            return
+        period = 1.0 / self.payload_rate
+        self._next_payload += period
+        if self._next_payload <= self.now:  # the rate is above the physics rate
+            self._next_payload = self.now + period
+        listened = [v for v in self.vehicles if v.links]
+        if not listened:
+            return
+        layout_due = self.now >= self._next_layout - 1e-9
+        if layout_due:
+            self._next_layout = self.now + LAYOUT_PERIOD
+        time_usec = round(self.now * 1e6)
+        gas, offset, clearance = self.world.sense()
+        positions = self.world.state.positions
+        ids = np.arange(1, self.world.n_vehicles + 1)
+        for vehicle in listened:
+            i = vehicle.index
+            others = ids != i + 1
+            autopilot = vehicle.autopilot
+            mav = autopilot.mav
+            fresh = [link for link in vehicle.links if layout_due or not link.has_layout]
+            if fresh:
+                layout = encode_layout(mav, self.world.swarm.sensors.offsets, time_usec)
+                for data in [msg.pack(mav) for msg in layout]:
+                    for link in fresh:
+                        link.send_bytes(data)
+                for link in fresh:
+                    link.has_layout = True
+            messages = encode_payload(
+                mav,
+                time_usec=time_usec,
+                gas=gas[i],
+                nearest_offset=offset[i],
+                nearest_clearance=float(clearance[i]),
+                neighbours_enu=positions[others],
+                neighbour_ids=ids[others],
+                frame=self.frame,
+                body_rpy=(0.0, 0.0, autopilot.yaw),
+            )
+            self._broadcast(vehicle, messages)

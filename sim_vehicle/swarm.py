@@ -17,7 +17,7 @@ from sim_vehicle import dynamics
 from sim_vehicle._arrays import BoolArray, FloatArray, points_array, row_norms
 from sim_vehicle.dynamics import PointMassState
 from sim_vehicle.sensors import GasSensors, sensor_offsets
-from sim_vehicle.world import MapState, generate_map, start_positions
+from sim_vehicle.world import MapState, Towers, generate_map, start_positions
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +57,48 @@ class Readings:
     def __post_init__(self) -> None:
         for value in vars(self).values():
             value.setflags(write=False)
+
+
+def nearest_objects(
+    positions: FloatArray, visible: BoolArray, uav_radius: float, towers: Towers
+) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """Offset to, clearance of and is-UAV flag of the nearest object of each UAV.
+
+    ``positions`` (n, 3) ENU; the objects are the other ``visible`` (n,) UAVs (spheres of
+    ``uav_radius``) and the towers. The conventions are those of ``Readings.nearest_offset``,
+    ``nearest_clearance`` and ``nearest_is_uav``: zeros, +inf and False without an object.
+    """
+    n = positions.shape[0]
+    clearance = np.full(n, np.inf)
+    offset = np.zeros((n, 3))
+    is_uav = np.zeros(n, dtype=bool)
+    idx = np.flatnonzero(visible)
+    if idx.size > 1:
+        sub = positions[idx]
+        delta = sub[None, :, :] - sub[:, None, :]  # [a, b]: from a to b
+        dist = row_norms(delta)
+        np.fill_diagonal(dist, np.inf)
+        nearest = dist.argmin(axis=1)
+        rows = np.arange(idx.size)
+        d = dist[rows, nearest]
+        clear = d - uav_radius
+        clearance[idx] = clear
+        offset[idx] = delta[rows, nearest] * (clear / np.maximum(d, 1e-12))[:, None]
+        is_uav[idx] = True
+    if towers.count:
+        delta_t = towers.centres[None, :, :] - positions[:, None, :2]
+        dist_t = row_norms(delta_t)
+        nearest = dist_t.argmin(axis=1)
+        rows = np.arange(n)
+        d = dist_t[rows, nearest]
+        clear = d - towers.radius
+        closer = clear < clearance
+        clearance = np.where(closer, clear, clearance)
+        toward = delta_t[rows, nearest] * (clear / np.maximum(d, 1e-12))[:, None]
+        offset[closer, :2] = toward[closer]
+        offset[closer, 2] = 0.0
+        is_uav &= ~closer
+    return offset, clearance, is_uav
 
 
 class Swarm:
@@ -204,48 +246,13 @@ class Swarm:
         result: BoolArray = hit & active
         return result
 
-    def _nearest(
-        self, positions: FloatArray, visible: BoolArray
-    ) -> tuple[FloatArray, FloatArray, BoolArray]:
-        """Offset to, clearance of and is-UAV flag of each UAV's nearest visible object."""
-        n = self.n_agents
-        clearance = np.full(n, np.inf)
-        offset = np.zeros((n, 3))
-        is_uav = np.zeros(n, dtype=bool)
-        idx = np.flatnonzero(visible)
-        if idx.size > 1:
-            sub = positions[idx]
-            delta = sub[None, :, :] - sub[:, None, :]  # [a, b]: from a to b
-            dist = row_norms(delta)
-            np.fill_diagonal(dist, np.inf)
-            nearest = dist.argmin(axis=1)
-            rows = np.arange(idx.size)
-            d = dist[rows, nearest]
-            clear = d - self.mission.swarm.uav_radius
-            clearance[idx] = clear
-            offset[idx] = delta[rows, nearest] * (clear / np.maximum(d, 1e-12))[:, None]
-            is_uav[idx] = True
-        towers = self._map.towers
-        if towers.count:
-            delta_t = towers.centres[None, :, :] - positions[:, None, :2]
-            dist_t = row_norms(delta_t)
-            nearest = dist_t.argmin(axis=1)
-            rows = np.arange(n)
-            d = dist_t[rows, nearest]
-            clear = d - towers.radius
-            closer = clear < clearance
-            clearance = np.where(closer, clear, clearance)
-            toward = delta_t[rows, nearest] * (clear / np.maximum(d, 1e-12))[:, None]
-            offset[closer, :2] = toward[closer]
-            offset[closer, 2] = 0.0
-            is_uav &= ~closer
-        return offset, clearance, is_uav
-
     def _read(self, state: PointMassState, collided: BoolArray, visible: BoolArray) -> Readings:
         """Readings of the current state; rows of UAVs out before the last step are kept."""
         positions = state.positions
         gas = self._sensors.read(self._map.plume, positions, self._noise_rng)
-        nearest_offset, nearest_clearance, nearest_is_uav = self._nearest(positions, visible)
+        nearest_offset, nearest_clearance, nearest_is_uav = nearest_objects(
+            positions, visible, self.mission.swarm.uav_radius, self._map.towers
+        )
         to_sources = self._map.sources[None, :, :] - positions[:, None, :]
         distances = row_norms(to_sources)
         which = distances.argmin(axis=1)

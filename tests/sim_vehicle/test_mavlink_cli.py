@@ -58,6 +58,7 @@ def test_module_prints_the_port_plan_and_serves_a_real_client() -> None:
         (["--mission", "quick", "-n", "0"], "n_vehicles"),
         (["--mission", "quick", "-n", "2", "--udp-port", "14641"], "udp_client_base"),
         (["--mission", "quick", "--speedup", "0"], "speedup"),
+        (["--mission", "quick", "--payload-rate", "-1"], "payload_rate"),
     ],
 )
 def test_errors_are_one_line_and_exit_2(
