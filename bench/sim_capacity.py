@@ -242,7 +242,7 @@ def main() -> int:
     p.add_argument("--payload-rate", type=float, default=5.0, help="payload Hz (0: none)")
     p.add_argument("--speedup", type=float, default=1000.0, help="asked of 10 vehicles")
     p.add_argument("--repeats", type=int, default=3, help="speedup runs; the median is reported")
-    p.add_argument("--mission", default="quick")
+    p.add_argument("--mission", default="paper_gas_search", help="its area must hold the ladder")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args()
 
@@ -259,9 +259,13 @@ def main() -> int:
     try:
         rows = []
         for n in ladder:
-            row = measure(
-                parent, mission, n, 1.0, args.seconds, args.stream_rate, args.payload_rate
-            )
+            try:
+                row = measure(
+                    parent, mission, n, 1.0, args.seconds, args.stream_rate, args.payload_rate
+                )
+            except ValueError as exc:  # the mission's area does not hold n vehicles
+                print(f"sim_capacity: stopping the ladder at {n} vehicles: {exc}", file=sys.stderr)
+                break
             rows.append(row)
             if not args.json:
                 print(_line(row), flush=True)
