@@ -38,7 +38,6 @@ import contextlib
 import json
 import multiprocessing as mp
 import os
-import random
 import selectors
 import socket
 import sys
@@ -137,25 +136,6 @@ def _client_main(conn: Connection) -> None:
 # ------------------------------------------------------------------ server side
 
 
-def _free(port: int) -> bool:
-    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
-        with socket.socket(socket.AF_INET, kind) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-    return True
-
-
-def free_base(stride: int, count: int) -> int:
-    """A random base port whose count ports (base + stride * i) are free on loopback."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - stride * count)
-        if all(_free(base + stride * i) for i in range(count)):
-            return base
-    raise RuntimeError("no free ports")
-
-
 def measure(
     conn: Connection,
     mission: Any,
@@ -166,7 +146,7 @@ def measure(
     payload_rate: float,
 ) -> dict[str, Any]:
     """One server of n vehicles with n clients: the timed window's numbers."""
-    from sim_vehicle.mavlink import MavlinkServer, PortPlan
+    from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
     stride = 10
     plan = PortPlan(

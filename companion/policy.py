@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-NamedArrays = dict[str, np.ndarray]
+from fedserver import NamedArrays
 
 
 class StackedMLP(nn.Module):

@@ -17,39 +17,48 @@ that did not, which matters only in Adam's first thousand or so steps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from companion.policy import ActorCritic
+from missions.schema import Learning
+
+_TABLE3 = Learning()
+"""The mission schema's learning defaults, which are the paper's Table 3: one source."""
 
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """PPO hyperparameters; the defaults are the paper's Table 3."""
+    """PPO hyperparameters; the defaults are the mission schema's, i.e. the paper's Table 3."""
 
-    learning_rate: float = 3e-4
-    """Adam step size (Table 3)."""
-    minibatch_size: int = 5
-    """Samples per model per optimizer step (Table 3)."""
-    epochs: int = 4
-    """Passes over the rollout per update (Table 3)."""
-    gamma: float = 0.99
-    """Discount factor (Table 3)."""
-    gae_lambda: float = 0.95
-    """GAE λ (Table 3)."""
-    clip_coef: float = 0.2
-    """Clipping parameter ε of L^CLIP (Table 3)."""
-    vf_coef: float = 0.5
-    """Value-loss coefficient (Table 3)."""
-    ent_coef: float = 0.0
+    learning_rate: float = _TABLE3.learning_rate
+    """Adam step size."""
+    minibatch_size: int = _TABLE3.minibatch_size
+    """Samples per model per optimizer step."""
+    epochs: int = _TABLE3.epochs
+    """Passes over the rollout per update."""
+    gamma: float = _TABLE3.gamma
+    """Discount factor."""
+    gae_lambda: float = _TABLE3.gae_lambda
+    """GAE λ."""
+    clip_coef: float = _TABLE3.clip_coef
+    """Clipping parameter ε of L^CLIP."""
+    vf_coef: float = _TABLE3.vf_coef
+    """Value-loss coefficient."""
+    ent_coef: float = _TABLE3.ent_coef
     """Entropy bonus; the paper has none."""
-    max_grad_norm: float | None = 0.5
+    max_grad_norm: float | None = _TABLE3.max_grad_norm
     """Gradient-norm clip, per model and per network (actor, critic); None disables it."""
-    normalize_advantages: bool = False
+    normalize_advantages: bool = _TABLE3.normalize_advantages
     """Normalize advantages per minibatch (off: a minibatch is 5 samples)."""
+
+    @classmethod
+    def from_learning(cls, lc: Learning) -> PPOConfig:
+        """The PPO settings of a mission's learning section."""
+        return cls(**{f.name: getattr(lc, f.name) for f in fields(cls)})
 
 
 class Batch(NamedTuple):
@@ -219,7 +228,6 @@ class PPO:
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.learning_rate, eps=1e-5, fused=True)
         self.generator = torch.Generator().manual_seed(seed)
         self.n_updates = 0
-        self._absent = torch.zeros(policy.n_agents, dtype=torch.bool)
 
     def update(self, batch: Batch) -> dict[str, float]:
         """``epochs`` passes of minibatch steps over the batch; returns diagnostics."""
@@ -241,7 +249,6 @@ class PPO:
         # horizon) is saved once and put back at the end, not around every step.
         absent = n_valid == 0
         saved_absent = self._save_rows(absent) if bool(absent.any()) else None
-        self._absent = absent
         for _ in range(cfg.epochs):
             # Each model shuffles its own valid samples and deals them round-robin to the
             # minibatches, so every minibatch gets some when the model has enough of them.
@@ -253,7 +260,7 @@ class PPO:
             for j in range(n_minibatches):
                 cols = order[:, j::n_minibatches]
                 mask = slot_valid[:, j::n_minibatches]
-                self._step(batch, rows, cols, mask, stats)
+                self._step(batch, rows, cols, mask, absent, stats)
         if saved_absent is not None:
             self._restore_rows(absent, saved_absent)
         self.n_updates += 1
@@ -272,6 +279,7 @@ class PPO:
         rows: torch.Tensor,
         cols: torch.Tensor,
         mask: torch.Tensor,
+        absent: torch.Tensor,
         stats: dict[str, list[float]],
     ) -> None:
         cfg = self.cfg
@@ -309,7 +317,7 @@ class PPO:
                 norm = net.deferred_sq_norms().sqrt()
                 scale = (cfg.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
             net.write_grads(scale)
-        idle_present = idle & ~self._absent
+        idle_present = idle & ~absent  # absent models are put back once, after update()
         saved = self._save_rows(idle_present) if bool(idle_present.any()) else None
         self.optimizer.step()
         if saved is not None:

@@ -57,23 +57,6 @@ CSV_FIELDS = (
 )
 
 
-def ppo_config(mission: Mission) -> PPOConfig:
-    """The PPO settings a mission's learning section gives."""
-    lc = mission.learning
-    return PPOConfig(
-        learning_rate=lc.learning_rate,
-        minibatch_size=lc.minibatch_size,
-        epochs=lc.epochs,
-        gamma=lc.gamma,
-        gae_lambda=lc.gae_lambda,
-        clip_coef=lc.clip_coef,
-        vf_coef=lc.vf_coef,
-        ent_coef=lc.ent_coef,
-        max_grad_norm=lc.max_grad_norm,
-        normalize_advantages=lc.normalize_advantages,
-    )
-
-
 def make_policy(mission: Mission, n_models: int, obs_dim: int, seed: int) -> ActorCritic:
     lc = mission.learning
     return ActorCritic(n_models, obs_dim, N_ACTIONS, lc.actor_hidden, lc.critic_hidden, seed)
@@ -114,7 +97,7 @@ def train(
     flight = Flight(mission, swarm, arrival="truth")
     obs = flight.start()
     obs_dim = obs.shape[1]
-    cfg = ppo_config(mission)
+    cfg = PPOConfig.from_learning(mission.learning)
     shared = mode == "central"
     policy = make_policy(mission, 1 if shared else n, obs_dim, seed)
     if not shared:

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 from safetensors import SafetensorError
-from safetensors.numpy import load_file, save, save_file
+from safetensors.numpy import load_file, save_file
 
+from fedserver import NamedArrays, encode
 from missions import Mission
 
-NamedArrays = dict[str, np.ndarray]
 FORMAT = "frl-swarm/actor-critic/1"
 
 
@@ -61,5 +61,5 @@ def load_checkpoint(path: Path) -> tuple[NamedArrays, dict[str, str]]:
 
 
 def model_nbytes(weights: NamedArrays) -> int:
-    """Bytes of the weights as they travel: one safetensors body, float32."""
-    return len(save({k: np.ascontiguousarray(v, dtype=np.float32) for k, v in weights.items()}))
+    """Bytes of the weights as they travel: the federation codec's safetensors body."""
+    return len(encode(weights))

@@ -17,6 +17,8 @@ import asyncio
 import contextlib
 import functools
 import logging
+import random
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -49,6 +51,26 @@ PAYLOAD_RATE = 5.0
 """Default Hz (vehicle clock) of each vehicle's payload: gas, nearest object, neighbours."""
 LAYOUT_PERIOD = 5.0
 """Vehicle seconds between two sensor layouts (0.2 Hz); a new link gets one at once."""
+
+
+def free_base(stride: int, count: int, host: str = "127.0.0.1") -> int:
+    """A random base port whose ``count`` ports (base + stride * i) are free for TCP and UDP
+    on ``host``: for tests and benchmarks that start servers beside other runs."""
+    for _ in range(200):
+        base = random.randrange(20000, 60000 - stride * count)
+        if all(_port_free(host, base + stride * i) for i in range(count)):
+            return base
+    raise RuntimeError(f"no {count} free ports {stride} apart on {host}")
+
+
+def _port_free(host: str, port: int) -> bool:
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                return False
+    return True
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import os
 import random
-import socket
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -22,30 +21,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from missions import load_mission
-from sim_vehicle.mavlink import MavlinkServer, PortPlan
+from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
 SPEEDUP = 10.0
 WAIT = 5.0
 """Wall seconds any single expectation may take."""
-
-
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_base(stride: int, count: int) -> int:
-    """A random base port whose count ports (base + stride * i) are free for TCP and UDP."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000)
-        ports = [base + stride * i for i in range(count)]
-        if all(_free(p, socket.SOCK_STREAM) and _free(p, socket.SOCK_DGRAM) for p in ports):
-            return base
-    raise RuntimeError("no free ports")
 
 
 @pytest.fixture()

@@ -23,11 +23,11 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: talk MAVLink 2 at once
 from pymavlink.dialects.v20 import ardupilotmega as mav
-from test_mavlink_endpoints import SPEEDUP, Client, free_base, speed_over
+from test_mavlink_endpoints import SPEEDUP, Client, speed_over
 
 from missions import load_mission
 from sim_vehicle.autopilot import STREAMABLE, default_parameters
-from sim_vehicle.mavlink import MavlinkServer, PortPlan
+from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
 SEED = 20261213
 FUZZ_WALL = 1.0

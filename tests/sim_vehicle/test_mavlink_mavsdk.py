@@ -19,8 +19,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import random
-import socket
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -36,7 +34,7 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
 from missions import load_mission
-from sim_vehicle.mavlink import MavlinkServer, PortPlan
+from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
 SPEEDUP = 5.0
 WAIT = 5.0
@@ -51,25 +49,6 @@ STREAMS = {"MAV1_EXT_STAT": 2, "MAV1_POSITION": 10, "MAV1_EXTRA1": 4, "MAV1_EXTR
 ATTITUDE, EXTENDED_SYS_STATE (landed state)."""
 
 T = TypeVar("T")
-
-
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_base(stride: int, count: int) -> int:
-    """A random base port whose count ports (base + stride * i) are free for TCP and UDP."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000)
-        ports = [base + stride * i for i in range(count)]
-        if all(_free(p, socket.SOCK_STREAM) and _free(p, socket.SOCK_DGRAM) for p in ports):
-            return base
-    raise RuntimeError("no free ports")
 
 
 async def step(what: str, awaitable: Awaitable[T]) -> T:

@@ -16,10 +16,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: talk MAVLink 2 at once
 from pymavlink.dialects.v20 import ardupilotmega as mav
-from test_mavlink_endpoints import SPEEDUP, Client, free_base
+from test_mavlink_endpoints import SPEEDUP, Client
 
 from missions import load_mission
-from sim_vehicle.mavlink import MavlinkServer, PortPlan
+from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 from sim_vehicle.payload import PayloadDecoder
 from sim_vehicle.sensors import sensor_offsets
 
