@@ -99,6 +99,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
     d.set_defaults(func=_cmd_demo)
+    _add_experiment(sub)
     return p
 
 
@@ -272,6 +273,63 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     scores = plot_scores([("FRL", result.csv_path)], out / "scores.png")
     positions = plot_final_positions(result.csv_path, out / "final_positions.png")
     print(f"    {scores}\n    {positions}\n    {out / 'evaluation.json'}")
+    return 0
+
+
+def _add_experiment(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    x = sub.add_parser(
+        "experiment",
+        help="the paper's Section 5 experiments as resumable sweeps over settings and seeds",
+    )
+    x.add_argument(
+        "name",
+        metavar="NAME",
+        help="fig5 fig6 fig7 fig8a fig8b fig9 fig10 fig11 comm baselines, or all",
+    )
+    x.add_argument("--out", type=Path, required=True, help="output folder (DIR/NAME/...)")
+    x.add_argument("--seeds", type=int, default=None, help="seeds 0..K-1 (default 3; fig6 1)")
+    x.add_argument(
+        "--episodes", type=int, default=None, help="episodes per run (default: per experiment)"
+    )
+    x.add_argument("--workers", type=int, default=None, help="worker processes (default 2)")
+    x.add_argument("--backend", choices=("local", "ray"), default="local")
+    x.add_argument("--address", default=None, help="Ray cluster address (--backend ray)")
+    x.add_argument("--mission", default=DEFAULT_MISSION, help="base mission")
+    x.add_argument(
+        "--no-safety",
+        action="store_true",
+        help="train without the separation and obstacle rules (on by default, as in the demo)",
+    )
+    x.add_argument("--eval-episodes", type=int, default=50, help="unseen maps (baselines)")
+    x.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="average score to reach (default: 0.8 of an episode's most)",
+    )
+    _add_set(x)
+    x.add_argument("--no-progress", action="store_true")
+    x.set_defaults(func=_cmd_experiment)
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from companion.experiment import SweepOptions, default_workers, run_experiments
+
+    opts = SweepOptions(
+        out=args.out,
+        seeds=args.seeds,
+        episodes=args.episodes,
+        workers=args.workers if args.workers is not None else default_workers(),
+        backend=args.backend,
+        address=args.address,
+        mission=args.mission,
+        safety=not args.no_safety,
+        overrides=_overrides(args.set),
+        eval_episodes=args.eval_episodes,
+        threshold=args.threshold,
+        progress=not args.no_progress,
+    )
+    run_experiments([args.name], opts)
     return 0
 
 

@@ -81,3 +81,167 @@ def _trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
     idx = np.arange(1, x.size + 1)
     lo = np.maximum(0, idx - window)
     return (csum[idx] - csum[lo]) / (idx - lo)
+
+
+# ------------------------------------------------------------------ experiment sweeps
+# Drawn from arrays that companion.experiment computes from the runs' episodes.csv files.
+
+Curve = tuple[str, np.ndarray, np.ndarray]
+"""(label, (seeds, episodes) of one quantity, (seeds, episodes) of another)."""
+
+
+def _band(ax: plt.Axes, x: np.ndarray, runs: np.ndarray, label: str) -> None:
+    """Mean over seeds (rows) with a band of one standard error."""
+    mean = runs.mean(axis=0)
+    line = ax.plot(x, mean, label=f"{label} ({runs.shape[0]} seeds)", lw=1.4)
+    if runs.shape[0] > 1:
+        se = runs.std(axis=0, ddof=1) / np.sqrt(runs.shape[0])
+        ax.fill_between(x, mean - se, mean + se, color=line[0].get_color(), alpha=0.2, lw=0)
+
+
+def plot_sweep(
+    curves: Sequence[Curve], out: Path, title: str, threshold: float | None = None, dpi: int = 80
+) -> Path:
+    """Average score over the last 100 episodes and the rolling success rate, per setting:
+    the mean over seeds with a band of one standard error (Figs. 5, 7-11)."""
+    fig, (ax_s, ax_r) = plt.subplots(1, 2, figsize=(11, 4))
+    for label, score, success in curves:
+        episodes = np.arange(1, score.shape[1] + 1)
+        _band(ax_s, episodes, score, label)
+        _band(ax_r, episodes, success, label)
+    if threshold is not None:
+        ax_s.axhline(threshold, color="0.5", ls=":", lw=1, label=f"threshold {threshold:g}")
+    ax_s.set(xlabel="episode", ylabel="average score (last 100 episodes)")
+    ax_r.set(xlabel="episode", ylabel="success rate (last 100 episodes)", ylim=(0, 1.02))
+    for ax in (ax_s, ax_r):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def plot_positions_grid(
+    cols: dict[str, np.ndarray],
+    bounds: tuple[tuple[float, float], tuple[float, float]],
+    out: Path,
+    title: str,
+    every: int = 20,
+    panels: int = 10,
+    dpi: int = 80,
+) -> Path:
+    """Final positions of every UAV on the map every ``every`` episodes, source starred
+    (Fig. 6): small multiples, five to a row."""
+    episodes = np.unique(cols["episode"])
+    chosen = [e for e in episodes if (e + 1) % every == 0][:panels] or list(episodes[-1:])
+    ncols = min(5, len(chosen))
+    nrows = -(-len(chosen) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(2.6 * ncols, 2.7 * nrows + 0.4), squeeze=False)
+    (e0, e1), (n0, n1) = bounds
+    for ax in axes.flat[len(chosen) :]:
+        ax.axis("off")
+    for ax, e in zip(axes.flat, chosen, strict=False):
+        sel = cols["episode"] == e
+        ok = cols["success"][sel] > 0
+        east, north = cols["final_east"][sel], cols["final_north"][sel]
+        ax.scatter(east[~ok], north[~ok], c="tab:red", s=14, label="UAV")
+        ax.scatter(east[ok], north[ok], c="tab:green", s=14, label="UAV at source")
+        ax.scatter(
+            cols["source_east"][sel][:1],
+            cols["source_north"][sel][:1],
+            marker="*",
+            c="gold",
+            edgecolors="k",
+            s=120,
+            label="source",
+        )
+        ax.set(xlim=(e0, e1), ylim=(n0, n1), aspect="equal")
+        ax.set_title(f"episode {int(e) + 1}: {int(ok.sum())}/{ok.size} at source", fontsize=8)
+        ax.tick_params(labelsize=6)
+    axes[0][0].legend(fontsize=6, loc="lower left")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def plot_comm(
+    curves: Sequence[Curve], threshold: float, out: Path, title: str, dpi: int = 80
+) -> Path:
+    """Average score against the bytes each UAV has sent so far, per mode, and the bytes
+    sent to reach ``threshold`` (curves: label, bytes per episode, score_avg100)."""
+    fig, (ax_c, ax_b) = plt.subplots(1, 2, figsize=(11, 4))
+    labels, needed, errs = [], [], []
+    for label, sent, score in curves:
+        cum = np.cumsum(sent, axis=1).mean(axis=0)
+        _band(ax_c, np.maximum(cum, 1.0), score, label)
+        reach = []
+        for s_row, b_row in zip(score, sent, strict=True):
+            hit = np.flatnonzero(s_row >= threshold)
+            if hit.size:
+                reach.append(float(b_row[: hit[0] + 1].sum()))
+        labels.append(f"{label}\n({len(reach)}/{score.shape[0]} reached)")
+        needed.append(np.mean(reach) if reach else np.nan)
+        errs.append(np.std(reach, ddof=1) / np.sqrt(len(reach)) if len(reach) > 1 else 0.0)
+    ax_c.axhline(threshold, color="0.5", ls=":", lw=1, label=f"threshold {threshold:g}")
+    ax_c.set(xscale="log", xlabel="bytes sent per UAV so far", ylabel="average score (last 100)")
+    ax_c.grid(alpha=0.3)
+    ax_c.legend(fontsize=7)
+    ax_b.bar(
+        labels, needed, yerr=errs, color=["tab:blue", "tab:orange", "tab:green"][: len(labels)]
+    )
+    ax_b.set(yscale="log", ylabel=f"bytes per UAV to reach score {threshold:g}")
+    ax_b.grid(alpha=0.3, axis="y")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def plot_baselines(rows: Sequence[dict[str, object]], out: Path, title: str, dpi: int = 80) -> Path:
+    """Success rate (bars, one standard error) and steps to the source (box plots) on unseen
+    maps, per plume, noise level and policy. ``rows`` as companion.experiment writes them."""
+    plumes = list(dict.fromkeys(str(r["plume"]) for r in rows))
+    policies = list(dict.fromkeys(str(r["policy"]) for r in rows))
+    noises = sorted({float(str(r["noise"])) for r in rows})
+    fig, axes = plt.subplots(2, len(plumes), figsize=(5.5 * len(plumes), 7), squeeze=False)
+    width = 0.8 / len(policies)
+    colors = ["tab:blue", "tab:orange", "tab:gray", "tab:green"]
+    for col, plume in enumerate(plumes):
+        ax_s, ax_b = axes[0][col], axes[1][col]
+        for k, policy in enumerate(policies):
+            sel = [r for r in rows if r["plume"] == plume and r["policy"] == policy]
+            sel.sort(key=lambda r: float(str(r["noise"])))
+            x = np.arange(len(noises)) + (k - (len(policies) - 1) / 2) * width
+            succ = [float(str(r["success_rate"])) for r in sel]
+            se = [float(str(r["success_se"])) for r in sel]
+            se = [0.0 if np.isnan(v) else v for v in se]
+            ax_s.bar(x, succ, width, yerr=se, label=policy, color=colors[k % len(colors)])
+            data = [np.asarray(r["steps"], dtype=float) for r in sel]
+            keep = [(xi, d) for xi, d in zip(x, data, strict=True) if d.size]
+            if keep:
+                bp = ax_b.boxplot(
+                    [d for _, d in keep],
+                    positions=[xi for xi, _ in keep],
+                    widths=width * 0.9,
+                    patch_artist=True,
+                    manage_ticks=False,
+                    flierprops={"markersize": 2},
+                )
+                for patch in bp["boxes"]:
+                    patch.set_facecolor(colors[k % len(colors)])
+        for ax in (ax_s, ax_b):
+            ax.set_xticks(np.arange(len(noises)), [f"noise {v:g}" for v in noises])
+            ax.grid(alpha=0.3, axis="y")
+        ax_s.set(title=f"{plume} plume", ylabel="success rate", ylim=(0, 1.05))
+        ax_b.set(ylabel="steps to source (successful UAVs)")
+        ax_s.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out

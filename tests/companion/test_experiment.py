@@ -1,0 +1,140 @@
+"""``companion experiment``: every experiment end to end at a tiny budget, resumable, the same
+results with any number of workers, and one-line errors. No test asserts a learning result."""
+
+import csv
+import sys
+
+import pytest
+
+from companion.cli import main
+from companion.experiment import EVAL_NOISES, EVAL_POLICIES, EXPERIMENTS, settings
+from companion.train import CSV_FIELDS
+
+TINY = [
+    "--mission",
+    "quick",
+    "--episodes",
+    "3",
+    "--seeds",
+    "1",
+    "--eval-episodes",
+    "1",
+    "--no-progress",
+    "--set",
+    "learning.actor_hidden=[32]",
+    "--set",
+    "learning.critic_hidden=[32]",
+]
+
+
+def rows(path):
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    assert main(["experiment", "all", "--out", str(out), "--workers", "2", *TINY]) == 0
+    return out
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_experiment_writes_its_outputs(sweep, name):
+    folder = sweep / name
+    labels = [s.label for s in settings(name)]
+    episodes = rows(folder / "episodes.csv")
+    assert list(episodes[0]) == ["setting", "seed", *CSV_FIELDS]
+    assert {r["setting"] for r in episodes} == set(labels)
+    assert {r["seed"] for r in episodes} == {"0"}
+    summary = rows(folder / "summary.csv")
+    assert [r["setting"] for r in summary] == labels
+    for key in (
+        "seeds",
+        "final_score_avg100",
+        "final_score_se",
+        "success_last100",
+        "episodes_to_threshold",
+        "train_wall_s",
+        "bytes_sent_per_uav",
+    ):
+        assert key in summary[0]
+    assert all(r["seeds"] == "1" and r["episodes"] == "3" for r in summary)
+    assert "| setting |" in (folder / "summary.md").read_text()
+    png = folder / f"{name}.png"
+    assert png.is_file() and png.stat().st_size > 1000
+    for label in labels:
+        assert (folder / "runs" / f"{label}-s0" / "run.json").is_file()
+
+
+def test_baselines_evaluate_every_policy_at_every_noise(sweep):
+    evaluation = rows(sweep / "baselines" / "evaluation.csv")
+    assert len(evaluation) == 2 * len(EVAL_NOISES) * len(EVAL_POLICIES)
+    assert {r["policy"] for r in evaluation} == set(EVAL_POLICIES)
+    assert {r["plume"] for r in evaluation} == {"isotropic", "wind"}
+
+
+def test_bytes_are_counted_per_mode(sweep):
+    summary = {r["setting"]: r for r in rows(sweep / "comm" / "summary.csv")}
+    assert int(summary["frl"]["bytes_sent_per_uav"]) > 0
+    assert int(summary["central"]["bytes_sent_per_uav"]) > 0
+    indep = {r["setting"]: r for r in rows(sweep / "fig7" / "summary.csv")}["independent"]
+    assert int(indep["bytes_sent_per_uav"]) == 0
+
+
+def test_a_restarted_sweep_redoes_no_run(sweep, capsys):
+    markers = sorted((sweep / "fig7" / "runs").glob("*/run.json"))
+    before = [m.stat().st_mtime_ns for m in markers]
+    # A new threshold only re-summarizes: -1000 is reached in the first episode.
+    args = ["experiment", "fig7", "--out", str(sweep), "--workers", "1", *TINY]
+    assert main([*args, "--threshold", "-1000"]) == 0
+    assert "at most 0 to train" in capsys.readouterr().out
+    assert [m.stat().st_mtime_ns for m in markers] == before
+    summary = rows(sweep / "fig7" / "summary.csv")
+    assert all(r["reached_threshold"] == "1/1" for r in summary)
+    assert all(float(r["episodes_to_threshold"]) == 1.0 for r in summary)
+
+
+def test_same_results_with_one_worker(sweep, tmp_path):
+    # Runs shared between experiments are trained once: fig7's frl is fig5's n3, copied.
+    assert "reused_from" in (sweep / "fig7" / "runs" / "frl-s0" / "run.json").read_text()
+    args = ["experiment", "fig7", "--out", str(tmp_path), "--workers", "1", *TINY]
+    assert main(args) == 0
+    alone = (tmp_path / "fig7" / "episodes.csv").read_text()
+    assert alone == (sweep / "fig7" / "episodes.csv").read_text()
+
+
+def test_a_changed_budget_redoes_the_run(tmp_path, capsys):
+    args = ["experiment", "fig6", "--out", str(tmp_path), "--workers", "1", *TINY]
+    assert main(args) == 0
+    assert main([*args, "--episodes", "2"]) == 0
+    assert "at most 1 to train" in capsys.readouterr().out
+    assert {r["episodes"] for r in rows(tmp_path / "fig6" / "summary.csv")} == {"2"}
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["nope"], "unknown experiment 'nope'"),
+        (["fig5", "--seeds", "0"], "--seeds must be at least 1"),
+        (["fig5", "--episodes", "0"], "--episodes must be at least 1"),
+        (["fig5", "--workers", "0"], "--workers must be at least 1"),
+        (["fig5", "--set", "sensors.noise_variance=-1"], "sensors.noise_variance"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
+    assert main(["experiment", *extra, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("companion: error: ")
+    assert message in err
+    assert not (tmp_path / "fig5").exists()
+
+
+def test_ray_backend_without_the_extra_says_so(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed, even where it is
+    args = ["experiment", "fig5", "--out", str(tmp_path), "--backend", "ray", "--address", "auto"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        "companion: error: --backend ray needs the 'ray' extra (pip install 'frl-swarm[ray]')\n"
+    )
