@@ -22,8 +22,9 @@ from fedserver.weights import NamedArrays
 __all__ = ["MalformedWeights", "checksum", "decode", "encode", "load_file", "save_file"]
 
 
-def encode(arrays: NamedArrays) -> bytes:
-    """Serialize named floating-point arrays to safetensors bytes.
+def encode(arrays: NamedArrays, *, metadata: dict[str, str] | None = None) -> bytes:
+    """Serialize named floating-point arrays to safetensors bytes, with an optional
+    string-to-string ``metadata`` header.
 
     Raises ``MalformedWeights`` for a name that is not a string or a tensor that is not a
     floating-point numpy array.
@@ -38,7 +39,7 @@ def encode(arrays: NamedArrays) -> bytes:
         # safetensors reads the raw buffer: a strided view must be made contiguous first
         # (not with np.ascontiguousarray, which turns a 0-d array into shape (1,)).
         tensors[name] = arr if arr.flags.c_contiguous else arr.copy(order="C")
-    data: bytes = safetensors.numpy.save(tensors)
+    data: bytes = safetensors.numpy.save(tensors, metadata=metadata)
     return data
 
 
@@ -64,14 +65,22 @@ def checksum(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def save_file(path: str | os.PathLike[str], arrays: NamedArrays) -> None:
+def save_file(
+    path: str | os.PathLike[str], arrays: NamedArrays, *, metadata: dict[str, str] | None = None
+) -> None:
     """Write the arrays to ``path`` atomically: a reader sees the old file or the new, whole.
 
     The bytes go to a temporary file in the same folder, are flushed to disk, and the file
     is renamed over ``path`` (``os.replace``); on any error the temporary file is removed.
     """
     target = Path(path)
-    data = encode(arrays)
+    data = encode(arrays, metadata=metadata)
+    write_atomic(target, data)
+
+
+def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically and durably (the recipe ``save_file`` uses)."""
+    target = Path(path)
     fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:

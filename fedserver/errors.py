@@ -25,3 +25,23 @@ class StaleUpdate(FederationError):
 
 class ConflictingUpload(FederationError):
     """An idempotency key already used by a different client in the same round."""
+
+
+class ChecksumMismatch(MalformedWeights):
+    """A body whose SHA-256 is not the checksum its sender declared."""
+
+
+class UnknownBaseVersion(FederationError):
+    """An update that claims a base model the server never published (or no longer accepts)."""
+
+
+class NotSelected(FederationError):
+    """An update from a client that was not selected for the round it names."""
+
+
+class UpdateOutOfBounds(IncompatibleUpdate):
+    """An update that moves the model further from its base than the configured bound."""
+
+
+class TooStale(StaleUpdate):
+    """An update whose base lags the current model by more than the server accepts."""

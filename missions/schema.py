@@ -340,6 +340,35 @@ class Learning(_Section):
         return self
 
 
+class FedServer(_Section):
+    """How the live federation server (``fedserver serve``) runs its rounds.
+
+    The offline trainer's simulated channel reads only the ``federation`` fields above
+    this section; these settings matter when the weights travel over HTTP.
+    """
+
+    mode: Literal["sync", "async"] = "sync"
+    """``sync``: rounds as in the paper (select, wait, aggregate). ``async``: buffered,
+    aggregate every ``async_buffer`` arriving updates, stale ones weighted down."""
+    round_deadline_s: PositiveFloat = 30.0
+    """Seconds a synchronous round waits for its selected UAVs."""
+    quorum: Annotated[int, Field(ge=1)] = 1
+    """Uploads a round needs at its deadline to aggregate; fewer, and the round closes
+    without a new model."""
+    async_buffer: Annotated[int, Field(ge=1)] = 3
+    """Updates per aggregation in async mode (K)."""
+    staleness_exponent: NonNegFloat = 0.5
+    """An update s versions behind weighs (1 + s)^-exponent times its experience."""
+    max_staleness: Annotated[int, Field(ge=0)] | None = None
+    """Most versions an update's base may lag the current model; null: any published one."""
+    max_update_ratio: PositiveFloat = 1.0
+    """Largest accepted ||update - base|| / ||base|| (L2 over all tensors)."""
+    max_body_bytes: Annotated[int, Field(ge=1024)] = 16 * 1024 * 1024
+    """Largest accepted request body (and decompressed model), bytes."""
+    selection_seed: int = 0
+    """Seed of the per-round draw of participants; a restart draws the same UAVs."""
+
+
 class Federation(_Section):
     """Federated averaging and the lossy channel (Sections 4.2, 5.4-5.6)."""
 
@@ -355,6 +384,8 @@ class Federation(_Section):
     strategy: Literal["fedavg", "median", "trimmed_mean"] = "fedavg"
     trim_ratio: Annotated[float, Field(ge=0, lt=0.5)] = 0.1
     """Share trimmed from each end, trimmed_mean."""
+    server: FedServer = FedServer()
+    """The live server's round settings (``fedserver serve``)."""
 
 
 class Safety(_Section):
