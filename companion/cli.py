@@ -282,9 +282,10 @@ def _add_experiment(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="the paper's Section 5 experiments as resumable sweeps over settings and seeds",
     )
     x.add_argument(
-        "name",
+        "names",
+        nargs="+",
         metavar="NAME",
-        help="fig5 fig6 fig7 fig8a fig8b fig9 fig10 fig11 comm baselines, or all",
+        help="fig5 fig6 fig7 fig8a fig8b fig9 fig10 fig11 comm baselines, or all (one or more)",
     )
     x.add_argument("--out", type=Path, required=True, help="output folder (DIR/NAME/...)")
     x.add_argument("--seeds", type=int, default=None, help="seeds 0..K-1 (default 3; fig6 1)")
@@ -329,7 +330,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         threshold=args.threshold,
         progress=not args.no_progress,
     )
-    run_experiments([args.name], opts)
+    run_experiments(args.names, opts)
     return 0
 
 

@@ -310,13 +310,21 @@ def execute_all(specs: Sequence[RunSpec], opts: SweepOptions) -> None:
         if not _complete(spec) and spec.key not in todo and not _reuse(spec, opts.out):
             todo[spec.key] = spec
     if todo:
+        # Longest first, so that no worker is left with a long run at the end.
+        ordered = sorted(todo.values(), key=_cost, reverse=True)
         if opts.backend == "ray":
-            _execute_ray(list(todo.values()), opts)
+            _execute_ray(ordered, opts)
         else:
-            _execute_local(list(todo.values()), opts)
+            _execute_local(ordered, opts)
     for spec in specs:
         if not _complete(spec) and not _reuse(spec, opts.out):
             raise RuntimeError(f"{spec.folder}: run did not complete")
+
+
+def _cost(spec: RunSpec) -> float:
+    """Rough relative cost of a run: agent-episodes, plus the evaluation's flights."""
+    flights = spec.episodes + 2 * len(EVAL_NOISES) * len(EVAL_POLICIES) * spec.eval_episodes // 5
+    return float(flights * (spec.setting.n_agents + 2))
 
 
 def _bar(total: int, opts: SweepOptions) -> tqdm[Any]:

@@ -138,3 +138,9 @@ def test_ray_backend_without_the_extra_says_so(tmp_path, capsys, monkeypatch):
     assert err == (
         "companion: error: --backend ray needs the 'ray' extra (pip install 'frl-swarm[ray]')\n"
     )
+
+
+def test_several_names_in_one_call(tmp_path):
+    args = ["experiment", "fig6", "comm", "--out", str(tmp_path), "--workers", "1", *TINY]
+    assert main(args) == 0
+    assert (tmp_path / "fig6" / "fig6.png").is_file() and (tmp_path / "comm" / "comm.png").is_file()
