@@ -118,6 +118,9 @@ class UploadResult(_Body):
     staleness: int = Field(description="Versions the update's base lags the current model.")
 
 
+# OpenAPI 3.1 describes a raw binary body by its media type with no schema.
+_BINARY: dict[str, Any] = {}
+
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorBody, "description": text}
     for code, text in {
@@ -232,10 +235,7 @@ def create_app(
         responses={
             **_ERRORS,
             200: {
-                "content": {
-                    m: {"schema": {"type": "string", "format": "binary"}}
-                    for m in MEDIA_TYPES.values()
-                },
+                "content": {m: _BINARY for m in MEDIA_TYPES.values()},
                 "description": "The model body; headers X-Model-Version, ETag, X-Checksum-Sha256.",
             },
             304: {"description": "If-None-Match matched: the client has this body already."},
@@ -281,10 +281,7 @@ def create_app(
         openapi_extra={
             "requestBody": {
                 "required": True,
-                "content": {
-                    m: {"schema": {"type": "string", "format": "binary"}}
-                    for m in MEDIA_TYPES.values()
-                },
+                "content": {m: _BINARY for m in MEDIA_TYPES.values()},
             }
         },
     )

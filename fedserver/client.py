@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import ssl
 import threading
 import time
 import uuid
@@ -138,12 +139,16 @@ class FedClient:
         self._rng = rng if rng is not None else np.random.default_rng()
         self._rng_lock = threading.Lock()
         headers = {"Authorization": f"Bearer {token}"} if token else {}
+        # A path names a CA bundle (a pinned self-signed certificate, say).
+        tls: bool | ssl.SSLContext = (
+            ssl.create_default_context(cafile=verify) if isinstance(verify, str) else verify
+        )
         self._http = [
             httpx.Client(
                 base_url=url.rstrip("/"),
                 headers=headers,
                 timeout=self.retry.timeout_s,
-                verify=verify,
+                verify=tls,
             )
             for url in self.urls
         ]

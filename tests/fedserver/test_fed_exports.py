@@ -21,7 +21,18 @@ def test_public_names_are_exported() -> None:
 
 
 def test_errors_are_value_errors() -> None:
-    for name in ("IncompatibleUpdate", "MalformedWeights", "StaleUpdate", "ConflictingUpload"):
+    names = (
+        "IncompatibleUpdate",
+        "MalformedWeights",
+        "StaleUpdate",
+        "ConflictingUpload",
+        "ChecksumMismatch",
+        "TooStale",
+        "UnknownBaseVersion",
+        "NotSelected",
+        "UpdateOutOfBounds",
+    )
+    for name in names:
         error = getattr(fedserver, name)
         assert issubclass(error, fedserver.FederationError)
         assert issubclass(error, ValueError)
