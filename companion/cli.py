@@ -53,6 +53,12 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--agents", type=int, default=None, help="UAVs (default: the mission's)")
     t.add_argument("--episodes", type=int, default=300)
     t.add_argument("--mode", choices=("frl", "central", "independent"), default="frl")
+    t.add_argument(
+        "--federation",
+        choices=("channel", "http"),
+        default="channel",
+        help="FRL rounds through the simulated channel, or a real fedserver on loopback",
+    )
     t.add_argument("--seed", type=int, default=0)
     t.add_argument(
         "--state",
@@ -151,6 +157,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         out_dir=args.out,
         progress=not args.no_progress,
+        federation=args.federation,
     )
     print(
         f"trained {args.mode} on {mission.name}: {result.env_steps} agent-steps in "

@@ -8,12 +8,19 @@
   model back.
 - ``independent``: local PPO with no federation at all.
 
+FRL's rounds go through the in-process ``SimulatedChannel`` by default (losses, duplicates
+and participation simulated), or with ``federation="http"`` through a real ``fedserver
+serve`` process on loopback and one ``FedClient`` per UAV (``send_paths`` > 1 becomes real
+duplicate sending to two server ports). Without losses and with every UAV taking part,
+both give the same models bit for bit.
+
 All UAVs fly in the same world at once, so they can collide with each other. Per-episode,
 per-agent metrics go to ``episodes.csv``; the final model to ``model.safetensors``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import time
 from collections import deque
@@ -26,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 from companion.actions import N_ACTIONS
+from companion.federation import HttpFederation
 from companion.flight import Flight
 from companion.policy import ActorCritic
 from companion.ppo import PPO, PPOConfig, RolloutBuffer
@@ -35,6 +43,7 @@ from missions import Mission
 from sim_vehicle import Swarm
 
 Mode = Literal["frl", "central", "independent"]
+Federation = Literal["channel", "http"]
 
 CSV_FIELDS = (
     "episode",
@@ -86,8 +95,12 @@ def train(
     seed: int = 0,
     out_dir: Path,
     progress: bool = True,
+    federation: Federation = "channel",
 ) -> TrainResult:
-    """Train on the bundled simulator and write episodes.csv and model.safetensors."""
+    """Train on the bundled simulator and write episodes.csv and model.safetensors.
+
+    ``federation``: how FRL's rounds travel (module docstring); ignored by other modes.
+    """
     torch.set_num_threads(mission.learning.torch_threads)
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = np.random.SeedSequence(seed).spawn(4)
@@ -107,8 +120,14 @@ def train(
             policy.set_weights(i, init)
     learner = PPO(policy, cfg, seed=seed)
     act_gen = torch.Generator().manual_seed(int(seeds[2].generate_state(1)[0]))
-    channel = SimulatedChannel(mission.federation, n) if mode == "frl" else None
     global_weights = policy.get_weights(0)
+    channel: SimulatedChannel | HttpFederation | None = None
+    if mode == "frl":
+        channel = (
+            HttpFederation(mission, global_weights, out_dir / "fedserver", n)
+            if federation == "http"
+            else SimulatedChannel(mission.federation, n)
+        )
     model_bytes = model_nbytes(global_weights)
     horizon = mission.learning.horizon
     buffer = RolloutBuffer(horizon if not shared else mission.episode.max_steps, n, obs_dim)
@@ -124,7 +143,9 @@ def train(
     t0 = time.perf_counter()
     csv_path = out_dir / "episodes.csv"
     bar = tqdm(range(episodes), desc=f"train {mode} x{n}", disable=not progress, unit="ep")
-    with csv_path.open("w", newline="") as fh:
+    with contextlib.ExitStack() as stack, csv_path.open("w", newline="") as fh:
+        if isinstance(channel, HttpFederation):
+            stack.enter_context(channel)
         writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         writer.writeheader()
         for episode in bar:
@@ -190,7 +211,7 @@ def train(
 
 
 def _federate(
-    channel: SimulatedChannel,
+    channel: SimulatedChannel | HttpFederation,
     episode: int,
     policy: ActorCritic,
     experience: np.ndarray,
