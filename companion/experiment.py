@@ -501,6 +501,7 @@ def run_curves(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
     return {
         "episode": cols["episode"][::n][:episodes],
+        "score": per_ep("score"),
         "score_avg100": per_ep("score_avg100"),
         "success": per_ep("success"),
         "bytes_sent": per_ep("bytes_sent"),
@@ -624,6 +625,10 @@ def _summary_row(
 ) -> dict[str, Any]:
     finals = [float(c["score_avg100"][-1]) for c in curves]
     success = [float(c["success"][-WINDOW:].mean()) for c in curves]
+    # Early learning: the average score after 100 episodes; fluctuation: the spread of the
+    # swarm's mean episode score over the last 100 episodes.
+    early = [float(c["score_avg100"][min(WINDOW, c["score_avg100"].size) - 1]) for c in curves]
+    spread = [float(c["score"][-WINDOW:].std()) for c in curves]
     reach: list[float] = []
     reach_bytes: list[float] = []
     for c in curves:
@@ -641,6 +646,8 @@ def _summary_row(
         "final_score_se": round(score_se, 2),
         "success_last100": round(succ_m, 3),
         "success_se": round(succ_se, 3),
+        "score_avg100_at_100": round(_mean_se(early)[0], 2),
+        "score_std_last100": round(_mean_se(spread)[0], 2),
         "reached_threshold": f"{len(reach)}/{len(curves)}",
         "episodes_to_threshold": round(float(np.mean(reach)), 1) if reach else float("nan"),
         "train_wall_s": round(float(np.mean([r["wall_time_s"] for r in records])), 1),

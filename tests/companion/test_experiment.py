@@ -55,6 +55,8 @@ def test_every_experiment_writes_its_outputs(sweep, name):
         "final_score_se",
         "success_last100",
         "episodes_to_threshold",
+        "score_avg100_at_100",
+        "score_std_last100",
         "train_wall_s",
         "bytes_sent_per_uav",
     ):
