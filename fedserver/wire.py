@@ -5,8 +5,9 @@
   bytes are shuffled (all low bytes of the tensor, then all high bytes, which groups the
   exponents so they compress), the result is stored as a safetensors F16 tensor, and the
   whole file is compressed with zstd. The receiver reverses it and widens to float32.
-  About 2.4x smaller than ``f32`` for the paper's model; the rounding error is at most
-  2^-11 of a weight's magnitude (bench/fedserver_load.py measures its effect).
+  2.25x smaller than ``f32`` for a trained paper model. Rounding costs at most 2^-11 of a
+  weight's magnitude in float16's normal range (|w| >= 6.1e-5) and at most 3e-8 absolute
+  below it; bench/fedserver_load.py measures what that does to a trained policy.
 
 Decoding untrusted bytes is bounded: the decompressed size may not exceed ``max_bytes``,
 so a small "zip bomb" body cannot exhaust memory, and safetensors never runs code.
@@ -100,10 +101,10 @@ def decode_wire(data: bytes, fmt: WireFormat, *, max_bytes: int) -> NamedArrays:
 def _shuffle(half: np.ndarray) -> np.ndarray:
     """float16 array whose raw bytes are the low bytes of ``half``, then its high bytes."""
     raw = np.ascontiguousarray(half.reshape(-1)).view(np.uint8).reshape(-1, 2)
-    return np.ascontiguousarray(raw.T).view(np.float16).reshape(half.shape)
+    return np.ascontiguousarray(raw.T).reshape(-1).view(np.float16).reshape(half.shape)
 
 
 def _unshuffle(shuffled: np.ndarray) -> np.ndarray:
     """Inverse of ``_shuffle``."""
     raw = np.ascontiguousarray(shuffled.reshape(-1)).view(np.uint8).reshape(2, -1)
-    return np.ascontiguousarray(raw.T).view(np.float16).reshape(shuffled.shape)
+    return np.ascontiguousarray(raw.T).reshape(-1).view(np.float16).reshape(shuffled.shape)

@@ -1,0 +1,114 @@
+"""The round coordinator without sockets: a driven clock, and crashes at the worst moments."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fedhelpers import nudged, small_model
+
+from fedserver.errors import NotSelected, StaleUpdate, TooStale, UnknownBaseVersion
+from fedserver.rounds import Coordinator, Upload, select_clients
+from fedserver.store import Store
+from fedserver.strategy import fedavg
+from missions import load_mission
+
+CLIENTS = ["uav1", "uav2", "uav3"]
+
+
+def coordinator(tmp_path: Path, now: float = 1000.0, **overrides: object) -> Coordinator:
+    fed = load_mission("quick", dict(overrides)).federation
+    return Coordinator(
+        fed, CLIENTS, Store(tmp_path / "state"), now=now, initial_model=small_model()
+    )
+
+
+def upload(
+    client: str, amount: float, *, round_id: int | None = 0, base: int = 0, key: str | None = None
+) -> Upload:
+    return Upload(
+        client=client,
+        arrays=nudged(small_model(), amount),
+        base_version=base,
+        experience=1.0,
+        key=key or f"{client}-{round_id}-{amount}",
+        checksum="0" * 64,
+        round_id=round_id,
+    )
+
+
+def test_selection_is_reproducible_and_the_right_size() -> None:
+    draws = [tuple(select_clients(CLIENTS, 0.67, seed=3, round_id=r)) for r in range(30)]
+
+    assert draws == [tuple(select_clients(CLIENTS, 0.67, seed=3, round_id=r)) for r in range(30)]
+    assert all(len(d) == 2 for d in draws) and len(set(draws)) == 3
+
+
+def test_a_crash_between_the_model_file_and_the_ledger_redoes_the_round(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    coord = coordinator(tmp_path)
+    coord.offer(upload("uav1", 0.01), now=1001.0)
+    coord.offer(upload("uav2", 0.02), now=1001.0)
+
+    def crash(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt("power lost after the model file was written")
+
+    monkeypatch.setattr(Store, "record_model", crash)
+    with pytest.raises(KeyboardInterrupt):
+        coord.offer(upload("uav3", 0.03), now=1002.0)
+    monkeypatch.undo()
+    assert (tmp_path / "state" / "models" / "v000001.safetensors").exists()  # an orphan
+
+    restarted = coordinator(tmp_path, now=1003.0)
+
+    assert restarted.version == 1  # the round had all its uploads and closed on restart
+    expected = fedavg([(nudged(small_model(), a), 1.0) for a in (0.01, 0.02, 0.03)])
+    np.testing.assert_array_equal(restarted.global_model["actor.bias"], expected["actor.bias"])
+    assert restarted.store.round(0) is not None and restarted.store.round(0).status == "aggregated"  # type: ignore[union-attr]
+
+
+def test_a_restart_after_the_deadline_closes_the_round_at_once(tmp_path: Path) -> None:
+    coord = coordinator(tmp_path, **{"federation.server.round_deadline_s": 5.0})
+    coord.offer(upload("uav1", 0.01), now=1001.0)
+
+    later = coordinator(tmp_path, now=1010.0, **{"federation.server.round_deadline_s": 5.0})
+    later.tick(1010.0)
+
+    assert later.version == 1
+    assert later.status(1010.0)["round"]["round_id"] == 1
+
+
+def test_round_rules(tmp_path: Path) -> None:
+    coord = coordinator(tmp_path, **{"federation.participation_ratio": 0.34})
+    selected = coord.status(1000.0)["round"]["selected"]
+    other = next(c for c in CLIENTS if c not in selected)
+
+    with pytest.raises(NotSelected):
+        coord.offer(upload(other, 0.01), now=1000.5)
+    with pytest.raises(StaleUpdate, match="has not opened"):
+        coord.offer(upload(selected[0], 0.01, round_id=4), now=1000.5)
+    with pytest.raises(StaleUpdate, match="names no round"):
+        coord.offer(upload(selected[0], 0.01, round_id=None), now=1000.5)
+    with pytest.raises(UnknownBaseVersion):
+        coord.offer(upload(selected[0], 0.01, base=3), now=1000.5)
+    assert coord.offer(upload(selected[0], 0.01), now=1000.5).version == 1
+    assert coord.rejected == 4 and coord.accepted == 1
+
+
+def test_async_refuses_an_update_older_than_max_staleness(tmp_path: Path) -> None:
+    coord = coordinator(
+        tmp_path,
+        **{
+            "federation.server.mode": "async",
+            "federation.server.async_buffer": 1,
+            "federation.server.max_staleness": 1,
+        },
+    )
+    coord.offer(upload("uav1", 0.01, round_id=None), now=1001.0)
+    coord.offer(upload("uav2", 0.01, round_id=None, base=1), now=1002.0)
+    assert coord.version == 2
+
+    with pytest.raises(TooStale, match="2 versions behind"):
+        coord.offer(upload("uav3", 0.01, round_id=None, base=0), now=1003.0)
