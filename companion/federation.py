@@ -61,6 +61,10 @@ class HttpFederation:
             init_model=init_file,
             tokens=tokens_file,
             ports=(0,) * fed.send_paths,
+            # A long run publishes a model per round; nothing lags, so keep the last few.
+            overrides=[]
+            if fed.server.keep_models is not None
+            else ["federation.server.keep_models=4"],
         )
         self._tokens = tokens
         self.clients: list[FedClient] = []

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sqlite3
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -140,7 +141,10 @@ class Coordinator:
             )
         self.metadata: dict[str, str] = dict(json.loads(store.get_meta("metadata") or "{}"))
         self.version = models[-1].version
-        self.model_checksums = {m.version: m.checksum for m in models}
+        # A pruned version (keep_models) keeps its ledger row but is no longer served.
+        self.model_checksums = {
+            m.version: m.checksum for m in models if self.store.model_path(m.version).exists()
+        }
         self.global_model = self.model(self.version)
         self._keys: dict[str, UploadRecord] = {u.idem_key: u for u in store.uploads()}
         self._round: RoundRecord | None = None
@@ -187,6 +191,12 @@ class Coordinator:
         self._cache[version] = arrays
         while len(self._cache) > _CACHED_MODELS:
             self._cache.popitem(last=False)
+        keep = self.settings.keep_models
+        if keep is not None:
+            for old in [v for v in self.model_checksums if v <= version - keep]:
+                del self.model_checksums[old]
+                self._cache.pop(old, None)
+                self.store.discard_model_file(old)
 
     # -- checks -----------------------------------------------------------------------
 
@@ -336,20 +346,30 @@ class Coordinator:
         else:
             self._open_round(rounds[-1].round_id + 1 if rounds else 0, now)
 
-    def _open_round(self, round_id: int, now: float, db: Any = None) -> None:
+    def _open_round(self, round_id: int, now: float) -> None:
+        opening = self._next_round(round_id, now, self.version)
+        with self.store.transaction() as db:
+            self._record_round(db, opening)
+        self._enter_round(opening)
+
+    def _next_round(self, round_id: int, now: float, base_version: int) -> RoundRecord:
+        """The record of a round about to open (nothing written yet)."""
         selected = select_clients(
             self.clients, self.cfg.participation_ratio, self.settings.selection_seed, round_id
         )
         deadline = now + self.settings.round_deadline_s
-        if db is None:
-            with self.store.transaction() as tx:
-                self.store.open_round(tx, round_id, now, deadline, selected, self.version)
-        else:
-            self.store.open_round(db, round_id, now, deadline, selected, self.version)
-        self._round = RoundRecord(
-            round_id, now, deadline, tuple(selected), self.version, "open", None, None, ""
+        return RoundRecord(
+            round_id, now, deadline, tuple(selected), base_version, "open", None, None, ""
         )
-        self._inbox = UploadInbox(round_id, reference=self.global_model)
+
+    def _record_round(self, db: sqlite3.Connection, rnd: RoundRecord) -> None:
+        self.store.open_round(
+            db, rnd.round_id, rnd.opened, rnd.deadline, rnd.selected, rnd.base_version
+        )
+
+    def _enter_round(self, rnd: RoundRecord) -> None:
+        self._round = rnd
+        self._inbox = UploadInbox(rnd.round_id, reference=self.global_model)
         self._round_uploads = []
 
     def tick(self, now: float) -> None:
@@ -365,28 +385,35 @@ class Coordinator:
         if not complete and now < rnd.deadline:
             return
         n = len(inbox)
+        used = [u.seq for u in self._round_uploads]
+        nxt = rnd.round_id + 1
         if n >= self.settings.quorum:
             new = aggregate(self.cfg.strategy, inbox.updates(), trim_ratio=self.cfg.trim_ratio)
             version = self.version + 1
             digest = self._write_model(version, new)
             how = "all selected" if complete else "deadline with quorum"
             note = f"{n} of {len(rnd.selected)} uploads ({how})"
+            opening = self._next_round(nxt, now, version)
             with self.store.transaction() as db:
                 self.store.record_model(db, version, digest, now, f"round {rnd.round_id}: {note}")
-                self.store.mark_used(db, [u.seq for u in self._round_uploads], version)
+                self.store.mark_used(db, used, version)
                 self.store.close_round(db, rnd.round_id, "aggregated", now, version, note)
-                self._adopt(version, new, digest)
-                self._open_round(rnd.round_id + 1, now, db)
+                self._record_round(db, opening)
+            # Memory follows the ledger only once the ledger has committed.
+            self._adopt(version, new, digest)
             log.info("round %d aggregated: %s -> version %d", rnd.round_id, note, version)
         else:
             note = (
                 f"deadline passed with {n} of {len(rnd.selected)} uploads "
                 f"(quorum {self.settings.quorum}); no new model"
             )
+            opening = self._next_round(nxt, now, self.version)
             with self.store.transaction() as db:
                 self.store.close_round(db, rnd.round_id, "failed", now, None, note)
-                self._open_round(rnd.round_id + 1, now, db)
+                self._record_round(db, opening)
             log.warning("round %d failed: %s", rnd.round_id, note)
+        self._enter_round(opening)
+        self.store.discard_upload_files(used)
 
     # -- asynchronous mode ------------------------------------------------------------
 
@@ -417,7 +444,8 @@ class Coordinator:
             with self.store.transaction() as db:
                 self.store.record_model(db, version, digest, now, note)
                 self.store.mark_used(db, [r.seq for r in batch], version)
-                self._adopt(version, new, digest)
+            self._adopt(version, new, digest)
+            self.store.discard_upload_files([r.seq for r in batch])
             log.info("%s -> version %d", note, version)
 
     # -- status -----------------------------------------------------------------------

@@ -306,5 +306,17 @@ class Store:
             for r in rows
         ]
 
+    def discard_upload_files(self, seqs: Sequence[int]) -> None:
+        """Delete the files of uploads a published model (or a failed round) has settled.
+
+        Their ledger rows stay: the idempotency keys still answer retries as duplicates.
+        """
+        for seq in seqs:
+            self.upload_path(seq).unlink(missing_ok=True)
+
+    def discard_model_file(self, version: int) -> None:
+        """Delete an old model's file (``keep_models``); its ledger row stays as history."""
+        self.model_path(version).unlink(missing_ok=True)
+
     def load_upload(self, seq: int) -> NamedArrays:
         return load_file(self.upload_path(seq))

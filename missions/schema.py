@@ -367,6 +367,8 @@ class FedServer(_Section):
     """Largest accepted request body (and decompressed model), bytes."""
     selection_seed: int = 0
     """Seed of the per-round draw of participants; a restart draws the same UAVs."""
+    keep_models: Annotated[int, Field(ge=1)] | None = None
+    """Published models kept on disk and servable (the newest N); null keeps every one."""
 
 
 class Federation(_Section):

@@ -19,7 +19,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_http_federation_gives_the_same_models_as_the_channel(tmp_path: Path) -> None:
-    mission = load_mission("quick")
+    mission = load_mission("quick", {"federation.server.keep_models": 3})
 
     by_channel = train(mission, episodes=3, seed=5, out_dir=tmp_path / "channel", progress=False)
     by_http = train(
@@ -32,8 +32,9 @@ def test_http_federation_gives_the_same_models_as_the_channel(tmp_path: Path) ->
     assert [r["score"] for r in channel_rows] == [r["score"] for r in http_rows]
     sent = [int(r["bytes_sent"]) for r in http_rows]
     assert all(s > 0 for s in sent)  # every UAV really uploaded, every round
-    ledger = tmp_path / "http" / "fedserver" / "state" / "models"
-    assert len(list(ledger.glob("v*.safetensors"))) == 1 + 3  # initial + one per round
+    state = tmp_path / "http" / "fedserver" / "state"
+    assert len(list((state / "models").glob("v*.safetensors"))) == 3  # 1 + 3 made, 3 kept
+    assert list((state / "uploads").iterdir()) == []  # settled uploads leave no files
 
 
 def test_two_paths_over_http_send_every_update_twice(tmp_path: Path) -> None:

@@ -112,3 +112,23 @@ def test_async_refuses_an_update_older_than_max_staleness(tmp_path: Path) -> Non
 
     with pytest.raises(TooStale, match="2 versions behind"):
         coord.offer(upload("uav3", 0.01, round_id=None, base=0), now=1003.0)
+
+
+def test_settled_upload_files_go_and_keep_models_prunes_old_versions(tmp_path: Path) -> None:
+    coord = coordinator(tmp_path, **{"federation.server.keep_models": 2})
+    for r in range(3):
+        for i, c in enumerate(CLIENTS):
+            coord.offer(upload(c, 0.001 * (i + 1), round_id=r, base=r), now=1001.0 + r)
+
+    assert coord.version == 3
+    assert list((tmp_path / "state" / "uploads").iterdir()) == []
+    kept = sorted(p.name for p in (tmp_path / "state" / "models").iterdir())
+    assert kept == ["v000002.safetensors", "v000003.safetensors"]
+    with pytest.raises(UnknownBaseVersion):
+        coord.offer(upload("uav1", 0.01, round_id=3, base=1), now=1010.0)
+    restarted = coordinator(tmp_path, now=1011.0, **{"federation.server.keep_models": 2})
+    assert sorted(restarted.model_checksums) == [2, 3]
+    # A retry of a settled upload is still a duplicate, though its file is gone.
+    assert (
+        restarted.offer(upload("uav1", 0.001, round_id=0, base=0), now=1012.0).status == "duplicate"
+    )
