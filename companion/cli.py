@@ -93,6 +93,27 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", type=Path, required=True, help="output folder for PNGs")
     pl.set_defaults(func=_cmd_plot)
 
+    f = sub.add_parser("fly", help="fly a real or simulated autopilot over MAVLink")
+    f.add_argument(
+        "--connect",
+        required=True,
+        help="pymavlink URL: udpin:0.0.0.0:14540, tcp:HOST:5760, /dev/ttyACM0",
+    )
+    f.add_argument("--baud", type=int, default=57600, help="serial links only")
+    f.add_argument("--mission", default=DEFAULT_MISSION)
+    src_f = f.add_mutually_exclusive_group(required=True)
+    src_f.add_argument("--model", type=Path, help="checkpoint to fly")
+    src_f.add_argument("--policy", choices=("gradient",), help="fly a baseline policy")
+    f.add_argument("--signing-key", type=Path, help="file with the 32-byte MAVLink 2 key")
+    f.add_argument("--end", choices=("land", "rtl", "hold"), default="land")
+    f.add_argument("--setpoint-rate", type=float, default=10.0, help="vehicle Hz, >= 5")
+    f.add_argument("--time-limit", type=float, default=None, help="vehicle s of search")
+    f.add_argument("--no-arm", action="store_true", help="wait for the pilot to arm")
+    f.add_argument("--log", type=Path, help="flight log, JSON lines")
+    f.add_argument("--summary", type=Path, help="write the summary JSON here")
+    _add_set(f)
+    f.set_defaults(func=_cmd_fly)
+
     d = sub.add_parser("demo", help="train FRL on the default mission, evaluate, plot")
     d.add_argument("--mission", default=DEFAULT_MISSION)
     d.add_argument("--episodes", type=int, default=500)
@@ -238,6 +259,39 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     positions = plot_final_positions(runs[0][1], args.out / "final_positions.png")
     print(f"plots: {scores}\n       {positions}")
     return 0
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from companion.agent import Agent, FlyOptions
+    from companion.link import MavlinkLink
+
+    if not args.setpoint_rate >= 5.0:
+        raise ValueError(f"--setpoint-rate must be at least 5 Hz, got {args.setpoint_rate}")
+    torch.set_num_threads(1)
+    mission = _mission(args)
+    policy = None
+    if args.model is not None:
+        policy, mission = _load_model(args.model, mission)
+    ep = mission.episode
+    options = FlyOptions(
+        decision_period_s=ep.decision_period,
+        setpoint_rate_hz=args.setpoint_rate,
+        takeoff_altitude=mission.swarm.start_altitude,
+        time_limit_s=args.time_limit
+        if args.time_limit is not None
+        else ep.max_steps * ep.decision_period,
+        end=args.end,
+        arm=not args.no_arm,
+    )
+    link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
+    try:
+        summary = Agent(link, mission, options, policy=policy, log_file=args.log).run()
+    finally:
+        link.close()
+    if args.summary is not None:
+        args.summary.write_text(json.dumps(summary, indent=2))
+    _print_summary({k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
+    return 0 if summary["end_reason"] in ("arrived", "time_limit") else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -1,0 +1,547 @@
+"""The live on-board agent: fly a real or simulated autopilot to the gas source over MAVLink.
+
+One decision per ``decision_period`` of vehicle time: telemetry, gas and ranging in,
+Algorithm 1 state, the policy (the same perception, policy and safety code as offline
+training, with a batch of one), the action-level safety rules, then a velocity. A separate
+setpoint thread re-sends the current velocity at ``setpoint_rate_hz`` (vehicle time), so
+neither PX4's offboard loss nor ArduPilot's GUID_TIMEOUT triggers while the companion is
+healthy, and clips every setpoint it sends against the geofence with the newest position.
+
+Safety between the policy and the autopilot (every intervention logged with its reason):
+
+- geofence: the mission's area (less ``safety.geofence_margin``) and altitude band; a
+  velocity that could not stop before the fence is cut to one that can, and a vehicle found
+  outside is flown back in;
+- speed limit ``safety.max_speed``; the separation and obstacle rules of ``safety``;
+- operator override: a mode change away from GUIDED/OFFBOARD by anyone else stops the
+  commanding at once, for good;
+- link loss: no autopilot HEARTBEAT for ``link_timeout_s`` vehicle seconds stops
+  commanding (the autopilot's own failsafes stay in charge);
+- stale position or gas, or a policy that raises or gives NaN: the vehicle holds;
+- low battery: return to launch.
+
+Timeouts and pacing are judged on the vehicle's clock (``MavlinkLink.speedup``), so the
+companion behaves the same against a SITL at ``--speedup 10`` as at 1.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Literal
+
+import numpy as np
+import torch
+
+from companion.actions import N_ACTIONS, STAY, best_direction, velocity_setpoints
+from companion.link import MAV, LinkError, MavlinkLink, Telemetry
+from companion.perception import (
+    PerceptionConfig,
+    build_state,
+    onboard_arrived,
+    sensed_gradient,
+)
+from companion.policy import ActorCritic
+from companion.safety import obstacle_filter, separation_filter
+from missions import Mission
+from sim_vehicle import sensor_offsets
+from sim_vehicle.plume import arrival_concentration, make_plume
+from sim_vehicle.world import ARRIVAL_RADIUS_FRACTION
+
+__all__ = ["Agent", "FlyOptions", "LiveReadings", "arrival_level"]
+
+log = logging.getLogger("companion.agent")
+
+EndAction = Literal["land", "rtl", "hold"]
+
+
+def arrival_level(mission: Mission) -> float:
+    """The on-board arrival test's concentration, from the mission alone.
+
+    ``episode.arrival_concentration`` when it is a number; for ``auto``, the highest
+    concentration the mission's plume model gives on a sphere of 0.9 x success_threshold
+    around a source, which does not depend on where the source is.
+    """
+    level = mission.episode.arrival_concentration
+    if level != "auto":
+        return float(level)
+    src = mission.world.sources[0]
+    centre = np.array([[0.0, 0.0, src.height]])
+    plume = make_plume(mission.world.plume, centre, np.array([src.strength]))
+    radius = ARRIVAL_RADIUS_FRACTION * mission.episode.success_threshold
+    return arrival_concentration(plume, centre[0], radius)
+
+
+@dataclass(frozen=True)
+class FlyOptions:
+    """How the live agent flies; times are vehicle seconds."""
+
+    decision_period_s: float
+    setpoint_rate_hz: float = 10.0
+    """Setpoints per vehicle second (>= 5 keeps PX4's and ArduPilot's timeouts away)."""
+    takeoff_altitude: float = 10.0
+    time_limit_s: float = 300.0
+    """Search time after takeoff; then the end action."""
+    hold_s: float = 3.0
+    """How long to hold at the source before the end action."""
+    end: EndAction = "land"
+    link_timeout_s: float = 3.0
+    stale_s: float = 1.5
+    """Position or gas older than this: hold."""
+    battery_rtl_percent: int = 20
+    arm: bool = True
+    """The companion may arm the vehicle (else it waits for the pilot to)."""
+    ready_timeout_s: float = 60.0
+    """Wall seconds to wait for the autopilot, a position and home."""
+
+
+@dataclass(frozen=True)
+class LiveReadings:
+    """One UAV's sensor values as perception's ``RawReadings`` (batch of one)."""
+
+    gas: np.ndarray
+    nearest_offset: np.ndarray
+    nearest_clearance: np.ndarray
+
+
+@dataclass
+class _Shared:
+    """State the decision loop and the setpoint thread share (under ``lock``)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    commanding: bool = False
+    in_control: bool = False
+    """The autopilot has been seen in the control mode since the companion took it."""
+    stop_reason: str | None = None
+    sent_wall: list[float] = field(default_factory=list)
+    clipped: bool = False
+
+
+Policy = Callable[[np.ndarray, Telemetry], int]
+
+
+class Agent:
+    """Flies one vehicle through one search; ``run`` returns the summary."""
+
+    def __init__(
+        self,
+        link: MavlinkLink,
+        mission: Mission,
+        options: FlyOptions,
+        *,
+        policy: ActorCritic | None = None,
+        log_file: Path | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.link = link
+        self.mission = mission
+        self.opt = options
+        self.policy = policy
+        self.cfg = PerceptionConfig(
+            sensor_offsets=sensor_offsets(mission.sensors),
+            uav_radius=mission.swarm.uav_radius,
+            state=mission.learning.state,
+            ranging_range=mission.sensors.ranging_range,
+            arrival_concentration=arrival_level(mission),
+            reward_clip=mission.learning.reward_clip,
+            collision_reward=mission.learning.collision_reward,
+            arrival_reward=mission.learning.arrival_reward,
+        )
+        self._gen = torch.Generator().manual_seed(seed)
+        self._shared = _Shared()
+        self.interventions: Counter[str] = Counter()
+        self.events: list[dict[str, Any]] = []
+        self._log: IO[str] | None = log_file.open("w") if log_file is not None else None
+        self.max_excursion = 0.0
+        self._t0_wall = time.monotonic()
+        self._streamer: threading.Thread | None = None
+        self._decision_lag_ms: list[float] = []
+
+    # -- the public run ---------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        """Connect, take control, search, end; the summary (also on a refusal or loss)."""
+        reached_at: float | None = None
+        end_reason = "unknown"
+        try:
+            self._ready()
+            self._take_control()
+            reached_at, end_reason = self._search()
+        except LinkError as err:
+            end_reason = f"link_error: {err}"
+            self._intervene("link_error", str(err))
+        finally:
+            self._release()
+        if end_reason in ("arrived", "time_limit"):
+            self._finish()
+        summary = {
+            "reached_source": reached_at is not None,
+            "seconds_to_source": reached_at,
+            "end_reason": end_reason,
+            "max_fence_excursion_m": round(self.max_excursion, 3),
+            "interventions": dict(self.interventions),
+            "setpoint_rate_hz": round(self._setpoint_rate(), 2),
+            "decision_latency_ms_p50": _pct(self._decision_lag_ms, 50),
+            "decision_latency_ms_p99": _pct(self._decision_lag_ms, 99),
+            "flavour": self.link.flavour,
+            "final_position_enu": None
+            if self.link.telemetry().pos_enu is None
+            else [round(float(v), 3) for v in self.link.telemetry().pos_enu],  # type: ignore[union-attr]
+        }
+        self._event("summary", **summary)
+        if self._log is not None:
+            self._log.close()
+        return summary
+
+    # -- phases -----------------------------------------------------------------------
+
+    def _ready(self) -> None:
+        flavour = self.link.wait_autopilot(self.opt.ready_timeout_s)
+        self._event("autopilot", flavour=flavour, mav_type=self.link.mav_type)
+        self.link.request_streams()
+        end = time.monotonic() + self.opt.ready_timeout_s
+        while True:
+            tel = self.link.telemetry()
+            if tel.pos_enu is not None and tel.home_set and tel.gas is not None:
+                break
+            if time.monotonic() > end:
+                missing = [
+                    name
+                    for name, ok in (
+                        ("position", tel.pos_enu is not None),
+                        ("home", tel.home_set),
+                        ("gas readings", tel.gas is not None),
+                    )
+                    if not ok
+                ]
+                raise LinkError(f"not ready: no {', '.join(missing)}")
+            if not tel.home_set:
+                self.link.command(MAV.MAV_CMD_GET_HOME_POSITION, check=False, retries=0)
+            time.sleep(0.05)
+        self._event("ready", position=_r(tel.pos_enu))
+
+    def _take_control(self) -> None:
+        link, opt = self.link, self.opt
+        tel = link.telemetry()
+        if link.flavour == "ardupilot":
+            link.set_mode("GUIDED")
+            self._arm()
+            link.takeoff(opt.takeoff_altitude, tel.home_amsl)
+        else:
+            self._arm()
+            link.takeoff(opt.takeoff_altitude, tel.home_amsl)
+        link.wait_until(
+            "takeoff",
+            lambda t: t.relative_alt is not None and t.relative_alt >= 0.9 * opt.takeoff_altitude,
+            vehicle_s=60.0,
+        )
+        with self._shared.lock:
+            self._shared.velocity = np.zeros(3)
+            self._shared.commanding = True
+        self._streamer = threading.Thread(target=self._stream, name="setpoints", daemon=True)
+        self._streamer.start()
+        if link.flavour == "px4":
+            # PX4 admits OFFBOARD only once setpoints stream.
+            time.sleep(max(0.3, 0.5 / link.speedup))
+            link.set_mode("OFFBOARD")
+        link.wait_until("control mode", link.in_control_mode, vehicle_s=5.0)
+        with self._shared.lock:
+            self._shared.in_control = True
+        self._event("in_control", mode=link.telemetry().mode)
+
+    def _arm(self) -> None:
+        if self.opt.arm:
+            self.link.arm()
+        else:
+            self._event("waiting_for_pilot_to_arm")
+        self.link.wait_until("armed", lambda t: t.armed, vehicle_s=120.0)
+
+    def _search(self) -> tuple[float | None, str]:
+        """The decision loop; returns (vehicle seconds to the source or None, end reason)."""
+        link, opt = self.link, self.opt
+        period = opt.decision_period_s
+        start_ms = link.telemetry().time_boot_ms
+        next_ms = start_ms
+        arrived_ms: int | None = None
+        while True:
+            # Wait for the vehicle clock to reach the next decision time.
+            while True:
+                stop = self._stop_reason()
+                if stop is not None:
+                    return self._seconds(arrived_ms, start_ms), stop
+                tel = link.telemetry()
+                if tel.time_boot_ms >= next_ms:
+                    break
+                time.sleep(0.002)
+            t_in = time.perf_counter()
+            next_ms += int(period * 1000)
+            elapsed_s = (tel.time_boot_ms - start_ms) / 1000.0
+            if (
+                tel.battery_remaining is not None
+                and tel.battery_remaining <= opt.battery_rtl_percent
+            ):
+                self._intervene("low_battery", f"{tel.battery_remaining}%")
+                self._stop_commanding("low_battery")
+                link.return_to_launch()
+                return self._seconds(arrived_ms, start_ms), "low_battery"
+            if arrived_ms is not None:
+                self._command(np.zeros(3))
+                if (tel.time_boot_ms - arrived_ms) / 1000.0 >= opt.hold_s:
+                    return self._seconds(arrived_ms, start_ms), "arrived"
+                continue
+            if elapsed_s >= opt.time_limit_s:
+                return None, "time_limit"
+            gas_age = self._gas_age_s(tel)
+            if link.vehicle_seconds_since(tel.received_wall) > opt.stale_s or gas_age > opt.stale_s:
+                self._intervene("stale_telemetry", f"gas {gas_age:.1f} s old")
+                self._command(np.zeros(3))
+                continue
+            readings = self._readings(tel)
+            if bool(onboard_arrived(readings.gas, self.cfg)[0]):
+                arrived_ms = tel.time_boot_ms
+                self._event("arrived", position=tel.pos_enu.tolist())  # type: ignore[union-attr]
+                self._command(np.zeros(3))
+                continue
+            state = build_state(readings, self.cfg)
+            action = self._decide(state, readings, tel)
+            if action is None:
+                self._command(np.zeros(3))
+                continue
+            action = self._safety_rules(action, readings, tel)
+            velocity = velocity_setpoints(np.array([action]), self.mission.episode.speed)[0]
+            self._command(velocity)
+            self._decision_lag_ms.append(1e3 * (time.perf_counter() - t_in))
+            self._event("decision", t=elapsed_s, pos=_r(tel.pos_enu), action=int(action))
+
+    def _finish(self) -> None:
+        """Hold, then the end action (land, return, or keep holding)."""
+        try:
+            if self.opt.end == "land":
+                self.link.land()
+            elif self.opt.end == "rtl":
+                self.link.return_to_launch()
+            self._event("end_action", action=self.opt.end)
+        except LinkError as err:
+            self._intervene("end_action_failed", str(err))
+
+    def _release(self) -> None:
+        with self._shared.lock:
+            self._shared.commanding = False
+        if self._streamer is not None:
+            self._streamer.join(2.0)
+
+    # -- decisions --------------------------------------------------------------------
+
+    def _decide(self, state: np.ndarray, readings: LiveReadings, tel: Telemetry) -> int | None:
+        """The policy's action, or None (hold) when it raises or gives nonsense."""
+        try:
+            if self.policy is None:
+                action = int(best_direction(sensed_gradient(readings.gas, self.cfg))[0])
+            else:
+                if not np.isfinite(state).all():
+                    raise ValueError("non-finite state")
+                actions, _, values = self.policy.act(state, self._gen, greedy=True)
+                if not np.isfinite(values).all():
+                    raise ValueError("non-finite value")
+                action = int(actions[0])
+        except Exception as err:  # any policy failure must end in a hold
+            self._intervene("policy_error", f"{type(err).__name__}: {err}")
+            return None
+        if not 0 <= action < N_ACTIONS:
+            self._intervene("policy_error", f"action {action} out of range")
+            return None
+        return action
+
+    def _safety_rules(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
+        safety, ep = self.mission.safety, self.mission.episode
+        chosen = np.array([action])
+        if safety.obstacle_rule:
+            vel = tel.vel_enu if tel.vel_enu is not None else np.zeros(3)
+            chosen = obstacle_filter(
+                chosen,
+                vel[None, :],
+                readings.nearest_offset,
+                readings.nearest_clearance,
+                ep.speed,
+                ep.decision_period,
+                safety.max_accel,
+                self.mission.swarm.uav_radius + safety.obstacle_margin,
+            )
+        if safety.separation_rule and tel.neighbours.shape[0] > 0 and tel.pos_enu is not None:
+            positions = np.vstack([tel.pos_enu[None, :], tel.neighbours])
+            actions = np.concatenate([chosen, np.full(tel.neighbours.shape[0], STAY)])
+            chosen = separation_filter(
+                positions,
+                actions,
+                ep.speed,
+                ep.decision_period,
+                safety.min_separation,
+                np.ones(positions.shape[0], dtype=bool),
+            )[:1]
+        if int(chosen[0]) != action:
+            self._intervene("safety_rule", f"action {action} -> {int(chosen[0])}")
+        return int(chosen[0])
+
+    def _readings(self, tel: Telemetry) -> LiveReadings:
+        assert tel.gas is not None
+        offset = tel.nearest_offset if tel.nearest_offset is not None else np.zeros(3)
+        clearance = tel.nearest_clearance if tel.nearest_clearance is not None else math.inf
+        return LiveReadings(
+            gas=tel.gas[None, :],
+            nearest_offset=offset[None, :],
+            nearest_clearance=np.array([clearance]),
+        )
+
+    def _gas_age_s(self, tel: Telemetry) -> float:
+        if tel.gas_time_usec is None:
+            return math.inf
+        return max(0.0, tel.time_boot_ms / 1000.0 - tel.gas_time_usec / 1e6)
+
+    # -- the setpoint thread ----------------------------------------------------------
+
+    def _command(self, velocity: np.ndarray) -> None:
+        with self._shared.lock:
+            self._shared.velocity = np.asarray(velocity, dtype=np.float64)
+
+    def _stop_reason(self) -> str | None:
+        with self._shared.lock:
+            return self._shared.stop_reason
+
+    def _stop_commanding(self, reason: str) -> None:
+        with self._shared.lock:
+            self._shared.commanding = False
+            if self._shared.stop_reason is None:
+                self._shared.stop_reason = reason
+
+    def _stream(self) -> None:
+        link, opt = self.link, self.opt
+        clipped_before = False
+        while True:
+            with self._shared.lock:
+                if not self._shared.commanding:
+                    return
+                velocity = self._shared.velocity.copy()
+            tel = link.telemetry()
+            self._track_fence(tel)
+            if link.vehicle_seconds_since(tel.heartbeat_wall) > opt.link_timeout_s:
+                self._intervene("link_lost", "no autopilot HEARTBEAT")
+                self._stop_commanding("link_lost")
+                return
+            with self._shared.lock:
+                watching = self._shared.in_control
+            if watching and not link.in_control_mode(tel):
+                self._intervene("operator_override", f"mode changed to {tel.mode}")
+                self._stop_commanding("operator_override")
+                return
+            if tel.pos_enu is None or link.vehicle_seconds_since(tel.received_wall) > opt.stale_s:
+                velocity = np.zeros(3)
+            else:
+                limited = self._limit(velocity, tel)
+                clipped = not np.allclose(limited, velocity)
+                if clipped and not clipped_before:
+                    self._intervene("geofence", f"{_r(velocity)} -> {_r(limited)}")
+                clipped_before = clipped
+                velocity = limited
+            if not np.isfinite(velocity).all():
+                velocity = np.zeros(3)
+            link.send_velocity_enu(velocity)
+            with self._shared.lock:
+                self._shared.sent_wall.append(time.monotonic())
+            time.sleep(1.0 / (opt.setpoint_rate_hz * link.speedup))
+
+    def _fence(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of the fence inside the margin: east, north, height above home."""
+        (e0, e1), (n0, n1) = self.mission.area.bounds
+        m = self.mission.safety.geofence_margin
+        band = self.mission.area.altitude
+        return np.array([e0 + m, n0 + m, band.min]), np.array([e1 - m, n1 - m, band.max])
+
+    def _limit(self, velocity: np.ndarray, tel: Telemetry) -> np.ndarray:
+        """Speed limit, then the geofence: stop before the fence, fly back if outside."""
+        safety = self.mission.safety
+        v = np.array(velocity, dtype=np.float64)
+        speed = float(np.linalg.norm(v))
+        if speed > safety.max_speed:
+            v *= safety.max_speed / speed
+        assert tel.pos_enu is not None
+        pos = np.array([tel.pos_enu[0], tel.pos_enu[1], tel.relative_alt or 0.0])
+        low, high = self._fence()
+        accel = 0.5 * safety.max_accel  # margin on the autopilot's braking
+        latency = 2.0 / self.opt.setpoint_rate_hz
+        for axis in range(3):
+            if pos[axis] < low[axis]:
+                v[axis] = max(v[axis], min(1.0, low[axis] - pos[axis] + 0.2))
+            elif pos[axis] > high[axis]:
+                v[axis] = min(v[axis], -min(1.0, pos[axis] - high[axis] + 0.2))
+            elif v[axis] > 0:
+                room = max(0.0, high[axis] - pos[axis])
+                v[axis] = min(v[axis], _stoppable(room, accel, latency))
+            elif v[axis] < 0:
+                room = max(0.0, pos[axis] - low[axis])
+                v[axis] = max(v[axis], -_stoppable(room, accel, latency))
+        return v
+
+    def _track_fence(self, tel: Telemetry) -> None:
+        if tel.pos_enu is None:
+            return
+        (e0, e1), (n0, n1) = self.mission.area.bounds
+        e, n = float(tel.pos_enu[0]), float(tel.pos_enu[1])
+        out = max(e0 - e, e - e1, n0 - n, n - n1, 0.0)
+        if tel.relative_alt is not None and tel.landed_state == 2:
+            out = max(out, tel.relative_alt - self.mission.area.altitude.max)
+        self.max_excursion = max(self.max_excursion, out)
+
+    def _setpoint_rate(self) -> float:
+        with self._shared.lock:
+            sent = list(self._shared.sent_wall)
+        if len(sent) < 2:
+            return 0.0
+        return (len(sent) - 1) / ((sent[-1] - sent[0]) * self.link.speedup)
+
+    # -- records ----------------------------------------------------------------------
+
+    def _seconds(self, arrived_ms: int | None, start_ms: int) -> float | None:
+        return None if arrived_ms is None else (arrived_ms - start_ms) / 1000.0
+
+    def _intervene(self, reason: str, detail: str) -> None:
+        self.interventions[reason] += 1
+        log.warning("intervention %s: %s", reason, detail)
+        self._event("intervention", reason=reason, detail=detail)
+
+    def _event(self, kind: str, **data: Any) -> None:
+        record = {"wall_s": round(time.monotonic() - self._t0_wall, 4), "event": kind, **data}
+        self.events.append(record)
+        if self._log is not None:
+            self._log.write(json.dumps(record, default=_jsonable) + "\n")
+            self._log.flush()
+
+
+def _stoppable(room: float, accel: float, latency: float) -> float:
+    """Largest speed toward a wall ``room`` metres away that can still stop before it."""
+    # v * latency + v^2 / (2 a) <= room
+    a, b, c = 1.0 / (2.0 * accel), latency, -room
+    return float((-b + math.sqrt(b * b - 4 * a * c)) / (2 * a))
+
+
+def _r(v: np.ndarray | None) -> list[float] | None:
+    return None if v is None else [round(float(x), 3) for x in v]
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return None if not values else round(float(np.percentile(values, q)), 4)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)

@@ -1,0 +1,464 @@
+"""The companion's MAVLink link to its flight controller (pymavlink backend).
+
+This is the only module that sees pymavlink messages. Everything above it gets a typed,
+frozen ``Telemetry`` snapshot and typed command results; a timeout is an explicit
+``LinkError``, never a ``None``.
+
+What it does, as a companion computer on a real vehicle should (../shared/MAVLINK_NOTES.md):
+
+- identifies itself as an onboard controller (component 191, ``MAV_TYPE_ONBOARD_CONTROLLER``)
+  with its own 1 Hz HEARTBEAT, under the vehicle's system id once it is known;
+- detects the autopilot from its HEARTBEAT (``autopilot`` 12 PX4, 3 ArduPilot; component 1);
+- asks for the telemetry it needs at the rates it needs: SET_MESSAGE_INTERVAL per message,
+  and for ArduPilot (whose default stream rates are 0) REQUEST_DATA_STREAM too;
+- decodes the payload (gas, nearest object, neighbours; docs/payload.md) with
+  ``sim_vehicle.payload.PayloadDecoder``, the contract's one reader;
+- keeps the vehicle clock: ``time_boot_ms`` of the latest position and how fast it runs
+  against the wall (a SITL at ``--speedup 5`` runs 5x), so that timeouts and setpoint
+  pacing are judged on the vehicle's time;
+- sends commands (COMMAND_LONG) and waits for the COMMAND_ACK from the commanded system and
+  component, with retries; sends velocity setpoints in LOCAL_NED with a velocity-only
+  type_mask (0x0DC7).
+
+Optional MAVLink 2 signing with a 32-byte key from a file.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pymavlink import mavutil
+
+from missions import Mission
+from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
+
+Flavour = Literal["px4", "ardupilot"]
+
+MAV = mavutil.mavlink
+COMPANION_COMPONENT = MAV.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+VELOCITY_ONLY = 0x0DC7
+"""type_mask: ignore position, acceleration, yaw and yaw rate; use velocity."""
+
+ARDUPILOT_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+PX4_MODES = {  # (main, sub); custom_mode = main << 16 | sub << 24
+    "POSCTL": (3, 0),
+    "OFFBOARD": (6, 0),
+    "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3),
+    "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
+}
+
+STREAMS_HZ = {
+    "GLOBAL_POSITION_INT": 10.0,
+    "LOCAL_POSITION_NED": 10.0,
+    "SYS_STATUS": 2.0,
+    "EXTENDED_SYS_STATE": 2.0,
+    "BATTERY_STATUS": 1.0,
+    "ATTITUDE": 5.0,
+    "HOME_POSITION": 0.5,
+}
+"""Telemetry the companion asks for, and at what rate (vehicle Hz)."""
+
+_ARDUPILOT_DATA_STREAMS = (
+    (MAV.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
+    (MAV.MAV_DATA_STREAM_POSITION, 10),
+    (MAV.MAV_DATA_STREAM_EXTRA1, 5),
+    (MAV.MAV_DATA_STREAM_EXTRA3, 2),
+)
+
+log = logging.getLogger("companion.link")
+
+__all__ = ["Flavour", "LinkError", "MavlinkLink", "Telemetry", "mode_name"]
+
+
+class LinkError(RuntimeError):
+    """The autopilot did not answer, refused, or the link is gone."""
+
+
+def mode_name(flavour: Flavour, custom_mode: int) -> str:
+    """The mode's name (``GUIDED``, ``OFFBOARD``, ``AUTO.LOITER``) or ``MODE(<n>)``."""
+    if flavour == "ardupilot":
+        for name, number in ARDUPILOT_MODES.items():
+            if number == custom_mode:
+                return name
+    else:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        for name, (m, s) in PX4_MODES.items():
+            if m == main and (s == sub or m != 4):
+                return name
+    return f"MODE({custom_mode})"
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What the link knows about the vehicle at one instant. Positions in mission ENU."""
+
+    received_wall: float
+    """time.monotonic() of the latest position (0 before the first)."""
+    time_boot_ms: int
+    """Vehicle clock of the latest position, ms."""
+    pos_enu: np.ndarray | None
+    """(3,) metres in the mission's local ENU frame (from GLOBAL_POSITION_INT)."""
+    vel_enu: np.ndarray | None
+    """(3,) m/s."""
+    relative_alt: float | None
+    """Metres above home."""
+    home_set: bool
+    home_amsl: float | None
+    """Home altitude above mean sea level, metres (from HOME_POSITION)."""
+    armed: bool
+    custom_mode: int
+    mode: str
+    landed_state: int
+    """MAV_LANDED_STATE (0 unknown, 1 on ground, 2 in air, 3 taking off, 4 landing)."""
+    battery_remaining: int | None
+    """Percent, or None when unknown."""
+    heartbeat_wall: float
+    """time.monotonic() of the latest autopilot HEARTBEAT."""
+    gas: np.ndarray | None
+    """(k,) latest gas readings."""
+    gas_time_usec: int | None
+    nearest_offset: np.ndarray | None
+    """(3,) ENU from the body centre to the nearest object's surface (zeros: none)."""
+    nearest_clearance: float | None
+    neighbours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(m, 3) ENU positions of the other swarm members heard."""
+    statustext: tuple[str, ...] = ()
+
+
+class MavlinkLink:
+    """One pymavlink connection to one autopilot, with a receiver and a heartbeat thread."""
+
+    def __init__(
+        self,
+        url: str,
+        mission: Mission,
+        *,
+        baud: int = 57600,
+        signing_key: Path | None = None,
+        target_system: int | None = None,
+    ) -> None:
+        self.url = url
+        self.mission = mission
+        self.frame = GeodeticFrame(
+            mission.area.origin.lat, mission.area.origin.lon, mission.area.origin.alt
+        )
+        self._conn = mavutil.mavlink_connection(
+            url,
+            baud=baud,
+            source_system=255,
+            source_component=COMPANION_COMPONENT,
+            dialect="ardupilotmega",
+            autoreconnect=True,
+        )
+        self._conn.mav.WIRE_PROTOCOL_VERSION = "2.0"
+        if signing_key is not None:
+            key = signing_key.read_bytes().strip()
+            if len(key) != 32:
+                raise ValueError(
+                    f"{signing_key}: a MAVLink signing key is 32 bytes, got {len(key)}"
+                )
+            self._conn.setup_signing(key, sign_outgoing=True)
+        self._send_lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._acks: dict[int, tuple[threading.Event, list[int]]] = {}
+        self._stop = threading.Event()
+        self.target_system = target_system
+        self.flavour: Flavour | None = None
+        self.mav_type: int | None = None
+        self.decoder: PayloadDecoder | None = None
+        self._pos: np.ndarray | None = None
+        self._vel: np.ndarray | None = None
+        self._rel_alt: float | None = None
+        self._received = 0.0
+        self._boot_ms = 0
+        self._home = False
+        self._home_amsl: float | None = None
+        self._armed = False
+        self._custom_mode = 0
+        self._landed = 0
+        self._battery: int | None = None
+        self._heartbeat = 0.0
+        self._texts: list[str] = []
+        self._clock: list[tuple[float, int]] = []
+        self.bad_frames = 0
+        self.messages = 0
+        self._listeners: list[Callable[[str], None]] = []
+        self._rx = threading.Thread(target=self._receive, name="mavlink-rx", daemon=True)
+        self._hb = threading.Thread(target=self._heartbeats, name="mavlink-hb", daemon=True)
+        self._rx.start()
+        self._hb.start()
+
+    # -- lifecycle --------------------------------------------------------------------
+
+    def close(self) -> None:
+        self._stop.set()
+        self._rx.join(2.0)
+        self._hb.join(2.0)
+        self._conn.close()
+
+    def wait_autopilot(self, timeout: float) -> Flavour:
+        """Wait for the autopilot's HEARTBEAT; returns its flavour (``LinkError`` if none)."""
+        end = time.monotonic() + timeout
+        while self.flavour is None:
+            if time.monotonic() > end:
+                raise LinkError(f"{self.url}: no autopilot HEARTBEAT within {timeout:g} s")
+            time.sleep(0.02)
+        return self.flavour
+
+    def request_streams(self) -> None:
+        """Ask for every message the companion uses at its rate (vehicle Hz)."""
+        for name, hz in STREAMS_HZ.items():
+            msg_id = getattr(MAV, f"MAVLINK_MSG_ID_{name}")
+            self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, check=False)
+        if self.flavour == "ardupilot":
+            for stream, hz in _ARDUPILOT_DATA_STREAMS:
+                with self._send_lock:
+                    self._conn.mav.request_data_stream_send(self._sys(), 1, stream, hz, 1)
+
+    # -- the vehicle clock ------------------------------------------------------------
+
+    @property
+    def speedup(self) -> float:
+        """Vehicle seconds per wall second, from the last ~5 s of positions (1 before)."""
+        with self._state_lock:
+            pts = list(self._clock)
+        if len(pts) < 2 or pts[-1][0] - pts[0][0] < 0.2:
+            return 1.0
+        rate = (pts[-1][1] - pts[0][1]) / 1000.0 / (pts[-1][0] - pts[0][0])
+        return float(min(max(rate, 0.01), 1000.0))
+
+    def vehicle_seconds_since(self, wall: float) -> float:
+        """Vehicle seconds elapsed since ``wall`` (a time.monotonic() value)."""
+        return (time.monotonic() - wall) * self.speedup
+
+    # -- telemetry --------------------------------------------------------------------
+
+    def telemetry(self) -> Telemetry:
+        dec = self.decoder
+        with self._state_lock:
+            return Telemetry(
+                received_wall=self._received,
+                time_boot_ms=self._boot_ms,
+                pos_enu=None if self._pos is None else self._pos.copy(),
+                vel_enu=None if self._vel is None else self._vel.copy(),
+                relative_alt=self._rel_alt,
+                home_set=self._home,
+                home_amsl=self._home_amsl,
+                armed=self._armed,
+                custom_mode=self._custom_mode,
+                mode=mode_name(self.flavour or "ardupilot", self._custom_mode),
+                landed_state=self._landed,
+                battery_remaining=self._battery,
+                heartbeat_wall=self._heartbeat,
+                gas=None if dec is None or dec.gas is None else np.array(dec.gas),
+                gas_time_usec=None if dec is None else dec.gas_time_usec,
+                nearest_offset=None
+                if dec is None or dec.nearest_offset is None
+                else np.array(dec.nearest_offset),
+                nearest_clearance=None if dec is None else dec.nearest_clearance,
+                neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
+                statustext=tuple(self._texts[-20:]),
+            )
+
+    def wait_until(
+        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
+    ) -> Telemetry:
+        """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
+        start = time.monotonic()
+        while True:
+            tel = self.telemetry()
+            if predicate(tel):
+                return tel
+            if self.vehicle_seconds_since(start) > vehicle_s and time.monotonic() - start > 1.0:
+                raise LinkError(f"{what}: not within {vehicle_s:g} vehicle seconds")
+            time.sleep(0.01)
+
+    # -- commands ---------------------------------------------------------------------
+
+    def command(
+        self, cmd: int, *params: float, timeout: float = 1.0, retries: int = 3, check: bool = True
+    ) -> int:
+        """COMMAND_LONG and wait for its ACK; returns MAV_RESULT.
+
+        ``check``: raise ``LinkError`` unless ACCEPTED. No ACK after every retry raises too.
+        """
+        p = list(params) + [0.0] * (7 - len(params))
+        event = threading.Event()
+        box: list[int] = []
+        with self._state_lock:
+            self._acks[cmd] = (event, box)
+        try:
+            for attempt in range(retries + 1):
+                with self._send_lock:
+                    self._conn.mav.command_long_send(self._sys(), 1, cmd, attempt, *p)
+                if event.wait(timeout):
+                    break
+            else:
+                raise LinkError(f"command {cmd}: no COMMAND_ACK from the autopilot")
+        finally:
+            with self._state_lock:
+                self._acks.pop(cmd, None)
+        result = box[0]
+        if check and result != MAV.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"command {cmd}: refused with MAV_RESULT {result}")
+        return result
+
+    def set_mode(self, name: str) -> None:
+        """DO_SET_MODE with the flavour's encoding of ``name`` (``LinkError`` if refused)."""
+        flag = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.flavour == "px4":
+            main, sub = PX4_MODES[name]
+            self.command(MAV.MAV_CMD_DO_SET_MODE, flag, main, sub)
+        else:
+            self.command(MAV.MAV_CMD_DO_SET_MODE, flag, ARDUPILOT_MODES[name])
+
+    def arm(self) -> None:
+        self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def takeoff(self, altitude_above_home: float, home_amsl: float | None) -> None:
+        """NAV_TAKEOFF as each autopilot takes it (ArduPilot: relative p7; PX4: AMSL p7)."""
+        if self.flavour == "px4":
+            p7 = math.nan if home_amsl is None else home_amsl + altitude_above_home
+            nan = math.nan
+            self.command(MAV.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, p7)
+        else:
+            self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_above_home)
+
+    def land(self) -> None:
+        self.command(MAV.MAV_CMD_NAV_LAND)
+
+    def return_to_launch(self) -> None:
+        self.command(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    @property
+    def control_mode(self) -> str:
+        """The mode in which the autopilot flies the companion's setpoints."""
+        return "OFFBOARD" if self.flavour == "px4" else "GUIDED"
+
+    def in_control_mode(self, tel: Telemetry) -> bool:
+        return tel.mode == self.control_mode
+
+    def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
+        """One velocity setpoint, LOCAL_NED frame, velocity-only type_mask."""
+        ve, vn, vu = (float(v) for v in vel_enu)
+        boot_ms = self.telemetry().time_boot_ms
+        with self._send_lock:
+            self._conn.mav.set_position_target_local_ned_send(
+                boot_ms & 0xFFFFFFFF,
+                self._sys(),
+                1,
+                MAV.MAV_FRAME_LOCAL_NED,
+                VELOCITY_ONLY,
+                0,
+                0,
+                0,
+                vn,
+                ve,
+                -vu,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+
+    # -- threads ----------------------------------------------------------------------
+
+    def _sys(self) -> int:
+        return self.target_system or 1
+
+    def _heartbeats(self) -> None:
+        while not self._stop.wait(1.0 if self.flavour else 0.25):
+            with self._send_lock:
+                self._conn.mav.heartbeat_send(
+                    MAV.MAV_TYPE_ONBOARD_CONTROLLER,
+                    MAV.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    MAV.MAV_STATE_ACTIVE,
+                )
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+            except (OSError, ValueError):
+                self.bad_frames += 1
+                time.sleep(0.05)
+                continue
+            if msg is None:
+                continue
+            self.messages += 1
+            try:
+                self._handle(msg)
+            except (ValueError, TypeError, AttributeError, KeyError) as err:
+                # A message with values the typed state cannot take: counted, logged, dropped.
+                self.bad_frames += 1
+                if self.bad_frames <= 3:
+                    log.warning("dropped %s: %s: %s", msg.get_type(), type(err).__name__, err)
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.bad_frames += 1
+            return
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if kind == "HEARTBEAT":
+            if comp != 1 or msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
+                return
+            if self.target_system is None:
+                self.target_system = src
+            if src != self.target_system:
+                return
+            with self._state_lock:
+                if self.flavour is None:
+                    self.flavour = "px4" if msg.autopilot == MAV.MAV_AUTOPILOT_PX4 else "ardupilot"
+                    self.mav_type = msg.type
+                    self._conn.mav.srcSystem = src  # the companion shares its vehicle's id
+                    self.decoder = PayloadDecoder(self.frame, system_id=src)
+                self._heartbeat = time.monotonic()
+                self._armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+                if msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                    self._custom_mode = msg.custom_mode
+            return
+        if self.target_system is None or src != self.target_system:
+            return
+        if self.decoder is not None and self.decoder.handle(msg):
+            return
+        with self._state_lock:
+            if kind == "GLOBAL_POSITION_INT":
+                lla = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+                self._pos = self.frame.to_enu([lla])[0]
+                self._vel = np.array([msg.vy, msg.vx, -msg.vz], dtype=np.float64) / 100.0
+                self._rel_alt = msg.relative_alt * 1e-3
+                now = time.monotonic()
+                self._received = now
+                self._boot_ms = int(msg.time_boot_ms)
+                self._clock.append((now, self._boot_ms))
+                while len(self._clock) > 2 and now - self._clock[0][0] > 5.0:
+                    self._clock.pop(0)
+            elif kind == "HOME_POSITION":
+                self._home = True
+                self._home_amsl = msg.altitude * 1e-3
+            elif kind == "EXTENDED_SYS_STATE":
+                self._landed = int(msg.landed_state)
+            elif kind == "SYS_STATUS":
+                if msg.battery_remaining >= 0:
+                    self._battery = int(msg.battery_remaining)
+            elif kind == "STATUSTEXT":
+                self._texts.append(str(msg.text))
+            elif kind == "COMMAND_ACK":
+                waiting = self._acks.get(int(msg.command))
+                if waiting is not None and msg.result != MAV.MAV_RESULT_IN_PROGRESS:
+                    waiting[1].append(int(msg.result))
+                    waiting[0].set()
