@@ -32,23 +32,23 @@ import math
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import IO, Any, Literal, Protocol
 
 import numpy as np
 import torch
 
 from companion.actions import N_ACTIONS, STAY, best_direction, velocity_setpoints
 from companion.link import MAV, LinkError, MavlinkLink, Telemetry
+from companion.onboard import OnboardLearner
 from companion.perception import (
     PerceptionConfig,
     build_state,
     onboard_arrived,
+    reward,
     sensed_gradient,
 )
-from companion.policy import ActorCritic
 from companion.safety import obstacle_filter, separation_filter
 from missions import Mission
 from sim_vehicle import sensor_offsets
@@ -125,7 +125,12 @@ class _Shared:
     clipped: bool = False
 
 
-Policy = Callable[[np.ndarray, Telemetry], int]
+class PolicyLike(Protocol):
+    """What the agent flies: ``ActorCritic`` (or any object with its ``act``)."""
+
+    def act(
+        self, obs: np.ndarray, generator: torch.Generator, greedy: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
 class Agent:
@@ -137,7 +142,8 @@ class Agent:
         mission: Mission,
         options: FlyOptions,
         *,
-        policy: ActorCritic | None = None,
+        policy: PolicyLike | None = None,
+        learner: OnboardLearner | None = None,
         log_file: Path | None = None,
         seed: int = 0,
     ) -> None:
@@ -145,6 +151,7 @@ class Agent:
         self.mission = mission
         self.opt = options
         self.policy = policy
+        self.learner = learner
         self.cfg = PerceptionConfig(
             sensor_offsets=sensor_offsets(mission.sensors),
             uav_radius=mission.swarm.uav_radius,
@@ -164,6 +171,8 @@ class Agent:
         self._t0_wall = time.monotonic()
         self._streamer: threading.Thread | None = None
         self._decision_lag_ms: list[float] = []
+        self.landed = False
+        self.arrived_position: list[float] | None = None
 
     # -- the public run ---------------------------------------------------------------
 
@@ -185,13 +194,25 @@ class Agent:
         summary = {
             "reached_source": reached_at is not None,
             "seconds_to_source": reached_at,
+            "arrived_position_enu": self.arrived_position,
             "end_reason": end_reason,
+            "landed": self.landed,
             "max_fence_excursion_m": round(self.max_excursion, 3),
             "interventions": dict(self.interventions),
             "setpoint_rate_hz": round(self._setpoint_rate(), 2),
             "decision_latency_ms_p50": _pct(self._decision_lag_ms, 50),
             "decision_latency_ms_p99": _pct(self._decision_lag_ms, 99),
+            "setpoint_jitter_ms_p99": self._jitter_ms(),
             "flavour": self.link.flavour,
+            "learning": None
+            if self.learner is None
+            else {
+                "updates": self.learner.updates,
+                "update_ms_p50": _pct(self.learner.update_ms, 50),
+                "uploads": self.learner.uploads,
+                "globals_adopted": self.learner.globals_adopted,
+                "global_version": self.learner.global_version,
+            },
             "final_position_enu": None
             if self.link.telemetry().pos_enu is None
             else [round(float(v), 3) for v in self.link.telemetry().pos_enu],  # type: ignore[union-attr]
@@ -305,30 +326,48 @@ class Agent:
                 self._command(np.zeros(3))
                 continue
             readings = self._readings(tel)
-            if bool(onboard_arrived(readings.gas, self.cfg)[0]):
-                arrived_ms = tel.time_boot_ms
-                self._event("arrived", position=tel.pos_enu.tolist())  # type: ignore[union-attr]
-                self._command(np.zeros(3))
-                continue
             state = build_state(readings, self.cfg)
-            action = self._decide(state, readings, tel)
-            if action is None:
+            arrived = bool(onboard_arrived(readings.gas, self.cfg)[0])
+            if self.learner is not None:
+                collided = bool(readings.nearest_clearance[0] <= self.mission.swarm.uav_radius)
+                self.learner.next_state(state, collided=collided, arrived=arrived)
+                self.learner.poll()
+            if arrived:
+                arrived_ms = tel.time_boot_ms
+                self.arrived_position = _r(tel.pos_enu)
+                self._event("arrived", position=self.arrived_position)
                 self._command(np.zeros(3))
                 continue
-            action = self._safety_rules(action, readings, tel)
+            decided = self._decide(state, readings, tel)
+            if decided is None:
+                self._command(np.zeros(3))
+                continue
+            wanted, logp, value = decided
+            action = self._safety_rules(wanted, readings, tel)
             velocity = velocity_setpoints(np.array([action]), self.mission.episode.speed)[0]
             self._command(velocity)
             self._decision_lag_ms.append(1e3 * (time.perf_counter() - t_in))
+            if self.learner is not None:
+                r = reward(
+                    np.array([action]), readings.gas, np.zeros(1, bool), np.zeros(1, bool), self.cfg
+                )
+                self.learner.record(state, action, logp, value, float(r[0]), action == wanted)
             self._event("decision", t=elapsed_s, pos=_r(tel.pos_enu), action=int(action))
 
     def _finish(self) -> None:
-        """Hold, then the end action (land, return, or keep holding)."""
+        """The end action: land (and wait for touchdown), return to launch, or hold."""
         try:
             if self.opt.end == "land":
                 self.link.land()
+                self._event("end_action", action="land")
+                self.link.wait_until(
+                    "landing", lambda t: t.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND, 120.0
+                )
+                self.landed = True
+                self._event("landed", position=_r(self.link.telemetry().pos_enu))
             elif self.opt.end == "rtl":
                 self.link.return_to_launch()
-            self._event("end_action", action=self.opt.end)
+                self._event("end_action", action="rtl")
         except LinkError as err:
             self._intervene("end_action_failed", str(err))
 
@@ -340,25 +379,30 @@ class Agent:
 
     # -- decisions --------------------------------------------------------------------
 
-    def _decide(self, state: np.ndarray, readings: LiveReadings, tel: Telemetry) -> int | None:
-        """The policy's action, or None (hold) when it raises or gives nonsense."""
+    def _decide(
+        self, state: np.ndarray, readings: LiveReadings, tel: Telemetry
+    ) -> tuple[int, float, float] | None:
+        """(action, log-prob, value), or None (hold) when the policy fails or gives nonsense."""
+        logp = value = 0.0
         try:
-            if self.policy is None:
+            if not np.isfinite(state).all():
+                raise ValueError("non-finite state")
+            if self.learner is not None:
+                action, logp, value = self.learner.act(state)
+            elif self.policy is None:
                 action = int(best_direction(sensed_gradient(readings.gas, self.cfg))[0])
             else:
-                if not np.isfinite(state).all():
-                    raise ValueError("non-finite state")
-                actions, _, values = self.policy.act(state, self._gen, greedy=True)
-                if not np.isfinite(values).all():
-                    raise ValueError("non-finite value")
-                action = int(actions[0])
+                actions, logps, values = self.policy.act(state, self._gen, greedy=True)
+                action, logp, value = int(actions[0]), float(logps[0]), float(values[0])
+            if not (np.isfinite(logp) and np.isfinite(value)):
+                raise ValueError("non-finite log-probability or value")
         except Exception as err:  # any policy failure must end in a hold
             self._intervene("policy_error", f"{type(err).__name__}: {err}")
             return None
         if not 0 <= action < N_ACTIONS:
             self._intervene("policy_error", f"action {action} out of range")
             return None
-        return action
+        return action, logp, value
 
     def _safety_rules(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
         safety, ep = self.mission.safety, self.mission.episode
@@ -424,6 +468,7 @@ class Agent:
     def _stream(self) -> None:
         link, opt = self.link, self.opt
         clipped_before = False
+        next_wall = time.monotonic()
         while True:
             with self._shared.lock:
                 if not self._shared.commanding:
@@ -455,7 +500,13 @@ class Agent:
             link.send_velocity_enu(velocity)
             with self._shared.lock:
                 self._shared.sent_wall.append(time.monotonic())
-            time.sleep(1.0 / (opt.setpoint_rate_hz * link.speedup))
+            # A fixed schedule (not sleep-after-work), re-based if it fell behind.
+            next_wall += 1.0 / (opt.setpoint_rate_hz * link.speedup)
+            pause = next_wall - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            else:
+                next_wall = time.monotonic()
 
     def _fence(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) of the fence inside the margin: east, north, height above home."""
@@ -498,6 +549,15 @@ class Agent:
         if tel.relative_alt is not None and tel.landed_state == 2:
             out = max(out, tel.relative_alt - self.mission.area.altitude.max)
         self.max_excursion = max(self.max_excursion, out)
+
+    def _jitter_ms(self) -> float | None:
+        """p99 of |interval - target| between setpoints, wall ms."""
+        with self._shared.lock:
+            sent = np.array(self._shared.sent_wall)
+        if sent.size < 3:
+            return None
+        target = 1.0 / (self.opt.setpoint_rate_hz * self.link.speedup)
+        return round(float(np.percentile(np.abs(np.diff(sent) - target), 99)) * 1e3, 3)
 
     def _setpoint_rate(self) -> float:
         with self._shared.lock:

@@ -101,9 +101,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     f.add_argument("--baud", type=int, default=57600, help="serial links only")
     f.add_argument("--mission", default=DEFAULT_MISSION)
-    src_f = f.add_mutually_exclusive_group(required=True)
-    src_f.add_argument("--model", type=Path, help="checkpoint to fly")
+    src_f = f.add_mutually_exclusive_group()
+    src_f.add_argument("--model", type=Path, help="checkpoint to fly (and learn from)")
     src_f.add_argument("--policy", choices=("gradient",), help="fly a baseline policy")
+    f.add_argument(
+        "--learn",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="keep training the model on board (a fresh one without --model)",
+    )
+    f.add_argument(
+        "--fedserver",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="federation server (repeat for several paths)",
+    )
+    f.add_argument("--client-id", default=None, help="federation client id (default uav<sysid>)")
+    f.add_argument("--token-file", type=Path, help="file holding this UAV's bearer token")
+    f.add_argument("--checkpoint", type=Path, help="keep the learned model here; resume from it")
     f.add_argument("--signing-key", type=Path, help="file with the 32-byte MAVLink 2 key")
     f.add_argument("--end", choices=("land", "rtl", "hold"), default="land")
     f.add_argument("--setpoint-rate", type=float, default=10.0, help="vehicle Hz, >= 5")
@@ -269,9 +285,21 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         raise ValueError(f"--setpoint-rate must be at least 5 Hz, got {args.setpoint_rate}")
     torch.set_num_threads(1)
     mission = _mission(args)
+    if args.policy is None and args.model is None and not args.learn:
+        raise ValueError("fly needs --model, --policy gradient, or --learn")
+    if args.policy is not None and args.learn:
+        raise ValueError("--learn trains a model; it cannot learn a --policy baseline")
+    if args.fedserver and not args.learn:
+        raise ValueError("--fedserver needs --learn (only learned weights are federated)")
     policy = None
-    if args.model is not None:
-        policy, mission = _load_model(args.model, mission)
+    resume = args.checkpoint if args.checkpoint is not None and args.checkpoint.exists() else None
+    if resume is not None or args.model is not None:
+        policy, mission = _load_model(resume or args.model, mission)
+    elif args.learn:
+        from companion.flight import perception_config
+
+        obs_dim = perception_config(mission, arrival_concentration=1.0).state_size
+        policy = make_policy(mission, 1, obs_dim, seed=0)
     ep = mission.episode
     options = FlyOptions(
         decision_period_s=ep.decision_period,
@@ -284,9 +312,30 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         arm=not args.no_arm,
     )
     link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
+    learner = None
+    background = None
     try:
-        summary = Agent(link, mission, options, policy=policy, log_file=args.log).run()
+        if args.learn:
+            from companion.onboard import OnboardLearner
+
+            assert policy is not None
+            if args.fedserver:
+                from fedserver.client import BackgroundClient, FedClient
+
+                link.wait_autopilot(60.0)
+                token = args.token_file.read_text().strip() if args.token_file else None
+                client_id = args.client_id or f"uav{link.target_system}"
+                background = BackgroundClient(FedClient(args.fedserver, client_id, token))
+            learner = OnboardLearner(
+                policy, mission, federation=background, checkpoint=args.checkpoint
+            )
+        agent = Agent(link, mission, options, policy=policy, learner=learner, log_file=args.log)
+        summary = agent.run()
     finally:
+        if learner is not None:
+            learner.close()
+        if background is not None:
+            background.close()
         link.close()
     if args.summary is not None:
         args.summary.write_text(json.dumps(summary, indent=2))
