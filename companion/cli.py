@@ -440,8 +440,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         threshold=args.threshold,
         progress=not args.no_progress,
     )
-    run_experiments(args.names, opts)
-    return 0
+    result = run_experiments(args.names, opts)
+    return 1 if result.failed else 0
 
 
 if __name__ == "__main__":

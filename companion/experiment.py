@@ -26,6 +26,7 @@ import multiprocessing
 import os
 import shutil
 import time
+import traceback
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -206,11 +207,11 @@ def default_workers() -> int:
 
 def run_experiments(
     names: Sequence[str], opts: SweepOptions, log: Callable[[str], None] = print
-) -> list[Path]:
+) -> SweepResult:
     """Run the named experiments (``all`` for every one) and write their outputs.
 
     Every run of every experiment goes to one pool, so the workers stay busy across
-    experiments. Returns the output folders, one per experiment.
+    experiments. A run that fails is left out of the outputs and listed in the result.
     """
     for value, what in ((opts.seeds, "seeds"), (opts.episodes, "episodes")):
         if value is not None and value < 1:
@@ -244,7 +245,25 @@ def run_experiments(
     log(f"done in {time.perf_counter() - t0:.0f} s")
     for name, folder in zip(chosen, outputs, strict=True):
         log(f"{name}: {folder / (name + '.png')}  {folder / 'summary.md'}")
-    return outputs
+    failed = sorted({s.folder for s in all_specs if not _complete(s)})
+    for folder_name in failed:
+        log(f"failed: {folder_name}: {_failure_text(folder_name)}")
+    return SweepResult(outputs, failed)
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    outputs: list[Path]
+    """One output folder per experiment."""
+    failed: list[str]
+    """Run folders whose run raised (their failed.json says why); left out of the outputs."""
+
+
+def _failure_text(folder: str) -> str:
+    try:
+        return str(json.loads((Path(folder) / "failed.json").read_text())["error"])
+    except (OSError, ValueError, KeyError):
+        return "no record"
 
 
 def plan(name: str, opts: SweepOptions) -> list[RunSpec]:
@@ -317,7 +336,7 @@ def execute_all(specs: Sequence[RunSpec], opts: SweepOptions) -> None:
         else:
             _execute_local(ordered, opts)
     for spec in specs:
-        if not _complete(spec) and not _reuse(spec, opts.out):
+        if not _complete(spec) and not _reuse(spec, opts.out) and read_failure(spec) is None:
             raise RuntimeError(f"{spec.folder}: run did not complete")
 
 
@@ -376,13 +395,45 @@ def _execute_ray(todo: list[RunSpec], opts: SweepOptions) -> None:
 def execute(spec: RunSpec) -> dict[str, Any]:
     """Train one run (and evaluate it, for the baselines); write run.json last.
 
-    Runs in a worker process: everything it needs is in ``spec``.
+    Runs in a worker process: everything it needs is in ``spec``. A run that raises writes
+    ``failed.json`` (its error) instead, so that one bad run does not stop the sweep; it is
+    tried again when the sweep is restarted.
     """
     folder = spec.path
     record = read_record(folder)
     if record is not None and record.get("key") == spec.key:
         return record
     (folder / "run.json").unlink(missing_ok=True)
+    (folder / "failed.json").unlink(missing_ok=True)
+    try:
+        return _execute(spec)
+    except Exception as exc:
+        folder.mkdir(parents=True, exist_ok=True)
+        csv_path = folder / "episodes.csv"
+        done = max(0, len(csv_path.read_text().splitlines()) - 1) if csv_path.is_file() else 0
+        failure = {
+            "key": spec.key,
+            "setting": spec.setting.label,
+            "seed": spec.seed,
+            "error": f"{type(exc).__name__}: {exc}",
+            "episode_rows_written": done,
+            "traceback": traceback.format_exc(limit=-4),
+        }
+        _write_json(folder / "failed.json", failure)
+        return failure
+
+
+def read_failure(spec: RunSpec) -> dict[str, Any] | None:
+    """The error of this run's last attempt, if it failed."""
+    try:
+        failure: dict[str, Any] = json.loads((spec.path / "failed.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return failure if failure.get("key") == spec.key else None
+
+
+def _execute(spec: RunSpec) -> dict[str, Any]:
+    folder = spec.path
     torch.set_num_threads(1)
     mission = load_mission(spec.mission, dict(spec.overrides))
     setting = spec.setting
@@ -539,7 +590,11 @@ def write_outputs(name: str, specs: Sequence[RunSpec], opts: SweepOptions) -> Pa
     folder = opts.out / name
     folder.mkdir(parents=True, exist_ok=True)
     threshold = threshold_for(opts, specs)
+    failed = [s for s in specs if not _complete(s)]
+    specs = [s for s in specs if _complete(s)]
     labels = list(dict.fromkeys(s.setting.label for s in specs))
+    if not specs:
+        raise RuntimeError(f"{name}: every run failed, e.g. {failed[0].folder}")
     curves: dict[str, list[dict[str, np.ndarray]]] = {label: [] for label in labels}
     records: dict[str, list[dict[str, Any]]] = {label: [] for label in labels}
     fields = ["setting", "seed", *CSV_FIELDS]
@@ -570,6 +625,9 @@ def write_outputs(name: str, specs: Sequence[RunSpec], opts: SweepOptions) -> Pa
         "",
         *_markdown(rows),
     ]
+    if failed:
+        md += ["", "Runs that failed (left out above; tried again when the sweep restarts):", ""]
+        md += [f"- {s.setting.label} seed {s.seed}: {_failure_text(s.folder)}" for s in failed]
     if name == "baselines":
         eval_rows = _evaluation_rows(records)
         _write_csv(

@@ -146,3 +146,26 @@ def test_several_names_in_one_call(tmp_path):
     args = ["experiment", "fig6", "comm", "--out", str(tmp_path), "--workers", "1", *TINY]
     assert main(args) == 0
     assert (tmp_path / "fig6" / "fig6.png").is_file() and (tmp_path / "comm" / "comm.png").is_file()
+
+
+def test_a_failing_run_does_not_stop_the_sweep(tmp_path, monkeypatch, capsys):
+    import companion.experiment as experiment
+
+    real_train = experiment.train
+
+    def flaky(mission, *, mode, **kw):
+        if mode == "central":
+            raise RuntimeError("probability tensor contains nan")
+        return real_train(mission, mode=mode, **kw)
+
+    monkeypatch.setattr(experiment, "train", flaky)
+    args = ["experiment", "fig7", "--out", str(tmp_path), "--workers", "1", *TINY]
+    assert main(args) == 1
+    assert "failed:" in capsys.readouterr().out
+    folder = tmp_path / "fig7"
+    assert "nan" in (folder / "runs" / "central-s0" / "failed.json").read_text()
+    assert [r["setting"] for r in rows(folder / "summary.csv")] == ["frl", "independent"]
+    assert "central seed 0: RuntimeError" in (folder / "summary.md").read_text()
+    monkeypatch.setattr(experiment, "train", real_train)
+    assert main(args) == 0  # tried again on restart
+    assert [r["setting"] for r in rows(folder / "summary.csv")] == ["frl", "central", "independent"]
