@@ -298,7 +298,11 @@ def plan(name: str, opts: SweepOptions) -> list[RunSpec]:
 
 def _key(mission: Mission, setting: Setting, episodes: int, seed: int, eval_episodes: int) -> str:
     what = {
-        "mission": mission.model_dump(mode="json", exclude={"name", "description"}),
+        # Only the fields that differ from the schema's defaults: a field added to the
+        # schema later (with a default) must not change the key of every finished run.
+        "mission": mission.model_dump(
+            mode="json", exclude={"name", "description"}, exclude_defaults=True
+        ),
         "mode": setting.mode,
         "n_agents": setting.n_agents,
         "episodes": episodes,
