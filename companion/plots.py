@@ -132,10 +132,10 @@ def plot_positions_grid(
     panels: int = 10,
     dpi: int = 80,
 ) -> Path:
-    """Final positions of every UAV on the map every ``every`` episodes, source starred
-    (Fig. 6): small multiples, five to a row."""
+    """Final positions of every UAV on the map after the first episode and then every
+    ``every`` episodes, source starred (Fig. 6): small multiples, five to a row."""
     episodes = np.unique(cols["episode"])
-    chosen = [e for e in episodes if (e + 1) % every == 0][:panels] or list(episodes[-1:])
+    chosen = [episodes[0], *(e for e in episodes[1:] if (e + 1) % every == 0)][:panels]
     ncols = min(5, len(chosen))
     nrows = -(-len(chosen) // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(2.6 * ncols, 2.7 * nrows + 0.4), squeeze=False)
