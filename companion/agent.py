@@ -513,7 +513,8 @@ class Agent:
         (e0, e1), (n0, n1) = self.mission.area.bounds
         m = self.mission.safety.geofence_margin
         band = self.mission.area.altitude
-        return np.array([e0 + m, n0 + m, band.min]), np.array([e1 - m, n1 - m, band.max])
+        mv = min(m, 0.25 * (band.max - band.min))  # a thin band keeps most of itself
+        return np.array([e0 + m, n0 + m, band.min + mv]), np.array([e1 - m, n1 - m, band.max - mv])
 
     def _limit(self, velocity: np.ndarray, tel: Telemetry) -> np.ndarray:
         """Speed limit, then the geofence: stop before the fence, fly back if outside."""

@@ -158,7 +158,8 @@ class MavlinkLink:
             source_system=255,
             source_component=COMPANION_COMPONENT,
             dialect="ardupilotmega",
-            autoreconnect=True,
+            # pymavlink's reconnect blocks inside write(); a control loop cannot wait on it.
+            autoreconnect=False,
         )
         self._conn.mav.WIRE_PROTOCOL_VERSION = "2.0"
         if signing_key is not None:
@@ -191,6 +192,7 @@ class MavlinkLink:
         self._texts: list[str] = []
         self._clock: list[tuple[float, int]] = []
         self.bad_frames = 0
+        self.send_errors = 0
         self.messages = 0
         self._listeners: list[Callable[[str], None]] = []
         self._rx = threading.Thread(target=self._receive, name="mavlink-rx", daemon=True)
@@ -222,8 +224,7 @@ class MavlinkLink:
             self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, check=False)
         if self.flavour == "ardupilot":
             for stream, hz in _ARDUPILOT_DATA_STREAMS:
-                with self._send_lock:
-                    self._conn.mav.request_data_stream_send(self._sys(), 1, stream, hz, 1)
+                self._send("request_data_stream_send", self._sys(), 1, stream, hz, 1)
 
     # -- the vehicle clock ------------------------------------------------------------
 
@@ -299,8 +300,7 @@ class MavlinkLink:
             self._acks[cmd] = (event, box)
         try:
             for attempt in range(retries + 1):
-                with self._send_lock:
-                    self._conn.mav.command_long_send(self._sys(), 1, cmd, attempt, *p)
+                self._send("command_long_send", self._sys(), 1, cmd, attempt, *p)
                 if event.wait(timeout):
                     break
             else:
@@ -352,41 +352,54 @@ class MavlinkLink:
         """One velocity setpoint, LOCAL_NED frame, velocity-only type_mask."""
         ve, vn, vu = (float(v) for v in vel_enu)
         boot_ms = self.telemetry().time_boot_ms
-        with self._send_lock:
-            self._conn.mav.set_position_target_local_ned_send(
-                boot_ms & 0xFFFFFFFF,
-                self._sys(),
-                1,
-                MAV.MAV_FRAME_LOCAL_NED,
-                VELOCITY_ONLY,
-                0,
-                0,
-                0,
-                vn,
-                ve,
-                -vu,
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
+        self._send(
+            "set_position_target_local_ned_send",
+            boot_ms & 0xFFFFFFFF,
+            self._sys(),
+            1,
+            MAV.MAV_FRAME_LOCAL_NED,
+            VELOCITY_ONLY,
+            0,
+            0,
+            0,
+            vn,
+            ve,
+            -vu,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
 
     # -- threads ----------------------------------------------------------------------
+
+    def _send(self, method: str, *args: Any) -> bool:
+        """One message out; a socket error is counted, never raised into the caller's loop
+        (the missing heartbeats then tell the agent the link is gone)."""
+        try:
+            with self._send_lock:
+                getattr(self._conn.mav, method)(*args)
+        except (OSError, AttributeError, ValueError) as err:
+            self.send_errors += 1
+            if self.send_errors <= 3:
+                log.warning("send %s failed: %s", method, err)
+            return False
+        return True
 
     def _sys(self) -> int:
         return self.target_system or 1
 
     def _heartbeats(self) -> None:
         while not self._stop.wait(1.0 if self.flavour else 0.25):
-            with self._send_lock:
-                self._conn.mav.heartbeat_send(
-                    MAV.MAV_TYPE_ONBOARD_CONTROLLER,
-                    MAV.MAV_AUTOPILOT_INVALID,
-                    0,
-                    0,
-                    MAV.MAV_STATE_ACTIVE,
-                )
+            self._send(
+                "heartbeat_send",
+                MAV.MAV_TYPE_ONBOARD_CONTROLLER,
+                MAV.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                MAV.MAV_STATE_ACTIVE,
+            )
 
     def _receive(self) -> None:
         while not self._stop.is_set():

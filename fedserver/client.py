@@ -354,6 +354,8 @@ class BackgroundClient:
         self.errors: list[str] = []
         self.dropped = 0
         """Submissions replaced by a newer one before they were sent."""
+        self.skipped = 0
+        """Submissions not sent: a synchronous round that did not select this client."""
         self._thread = threading.Thread(target=self._run, name="fedclient", daemon=True)
         self._thread.start()
 
@@ -365,7 +367,11 @@ class BackgroundClient:
         experience: float,
         round_id: int | None = None,
     ) -> None:
-        """Queue an update (a copy of the arrays) and return at once."""
+        """Queue an update (a copy of the arrays) and return at once.
+
+        Without ``round_id``, a synchronous server's open round is used if it selected this
+        client; otherwise the update is skipped (``skipped``). An async server takes it as is.
+        """
         snapshot = {k: np.array(v, copy=True) for k, v in arrays.items()}
         with self._cond:
             if self._pending is not None:
@@ -383,6 +389,32 @@ class BackgroundClient:
                 return None
             self._delivered = model
             return model
+
+    def _send(
+        self, arrays: NamedArrays, base: int, experience: float, round_id: int | None
+    ) -> None:
+        try:
+            if round_id is None:
+                round_id = self._current_round()
+                if round_id == -1:
+                    self.skipped += 1
+                    return
+            receipt = self.client.upload(
+                arrays, base_version=base, experience=experience, round_id=round_id
+            )
+            self.receipts.append(receipt)
+        except FedClientError as err:
+            self.errors.append(str(err))
+            log.warning("upload failed: %s", err)
+
+    def _current_round(self) -> int | None:
+        """For a submission without a round: the open sync round if it selected this client
+        (-1 if it did not), None for an async server."""
+        status = self.client.status()
+        rnd = status.get("round")
+        if status.get("mode") != "sync" or rnd is None:
+            return None
+        return int(rnd["round_id"]) if self.client.client_id in rnd["selected"] else -1
 
     def close(self, timeout: float = 5.0) -> None:
         with self._cond:
@@ -402,15 +434,7 @@ class BackgroundClient:
                     return
                 job, self._pending = self._pending, None
             if job is not None:
-                arrays, base, experience, round_id = job
-                try:
-                    receipt = self.client.upload(
-                        arrays, base_version=base, experience=experience, round_id=round_id
-                    )
-                    self.receipts.append(receipt)
-                except FedClientError as err:
-                    self.errors.append(str(err))
-                    log.warning("upload failed: %s", err)
+                self._send(*job)
             if time.monotonic() >= next_poll:
                 next_poll = time.monotonic() + self.poll_s
                 try:

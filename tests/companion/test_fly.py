@@ -1,0 +1,295 @@
+"""The live companion over real sockets against sim_vehicle, both flavours.
+
+Every flight is the real thing end to end: the simulator's MAVLink vehicle on loopback (in
+this process, on its own thread, at a speedup), the companion's pymavlink link, its
+decision loop and setpoint thread. Truth (where the source is, where the vehicle is, its
+mode) is read from the simulator's world, never from the companion.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from pymavlink import mavutil
+
+from companion.agent import Agent, FlyOptions
+from companion.cli import main
+from companion.link import MavlinkLink
+from companion.train import make_policy
+from fedserver.client import FedClient
+from fedserver.codec import save_file
+from fedserver.local import LocalServer
+from missions import Mission, load_mission
+from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
+
+CHECKPOINT = Path(__file__).parent.parent / "data" / "quick_frl_rules.safetensors"
+SPEEDUP = 5.0
+RULES = {"safety.separation_rule": True, "safety.obstacle_rule": True}
+
+
+class Sim:
+    """One simulated vehicle with a PX4-style UDP link, a TCP server and a UDP server."""
+
+    def __init__(
+        self, flavour: str, seed: int = 3, mission: Mission | None = None, speedup: float = SPEEDUP
+    ) -> None:
+        self.mission = mission or load_mission("quick", RULES)
+        base = free_base(1, 3)
+        self.ports = PortPlan(
+            tcp_base=base, udp_client_base=base + 1, udp_server_base=base + 2, tcp_stride=10
+        )
+        self.server = MavlinkServer(
+            self.mission,
+            n_vehicles=1,
+            flavour=flavour,  # type: ignore[arg-type]
+            speedup=speedup,
+            ports=self.ports,
+            seed=seed,
+        )
+        self.server.start()
+        self.flavour = flavour
+
+    def url(self) -> str:
+        if self.flavour == "px4":
+            return f"udpin:127.0.0.1:{self.ports.udp_client(0)}"
+        return f"tcp:127.0.0.1:{self.ports.tcp(0)}"
+
+    @property
+    def source(self) -> np.ndarray:
+        return np.asarray(self.server.world.swarm.map.sources[0])
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.asarray(self.server.world.state.positions[0])
+
+    def mode(self) -> str:
+        return str(self.server.vehicles[0].autopilot.mode.name)
+
+
+@pytest.fixture(params=["px4", "ardupilot"])
+def sim(request: pytest.FixtureRequest) -> Iterator[Sim]:
+    s = Sim(request.param)
+    yield s
+    s.server.stop()
+
+
+def fly(sim: Sim, tmp_path: Path, *extra: str) -> dict[str, Any]:
+    summary = tmp_path / "summary.json"
+    code = main(
+        ["fly", "--connect", sim.url(), "--mission", "quick",
+         "--set", "safety.separation_rule=true", "--set", "safety.obstacle_rule=true",
+         "--summary", str(summary),
+         "--log", str(tmp_path / "flight.jsonl"), *extra]
+    )  # fmt: skip
+    result: dict[str, Any] = json.loads(summary.read_text())
+    result["exit_code"] = code
+    return result
+
+
+def test_flies_a_trained_checkpoint_to_the_source_holds_and_lands(sim: Sim, tmp_path: Path) -> None:
+    summary = fly(sim, tmp_path, "--model", str(CHECKPOINT))
+
+    assert summary["exit_code"] == 0
+    assert summary["reached_source"] and summary["end_reason"] == "arrived"
+    arrived = np.array(summary["arrived_position_enu"])
+    assert np.linalg.norm(arrived - sim.source) <= sim.mission.episode.success_threshold
+    assert summary["landed"] and sim.position[2] < sim.source[2] - 3.0  # on the ground now
+    assert summary["max_fence_excursion_m"] == 0.0
+    assert summary["setpoint_rate_hz"] >= 5.0
+    log = [json.loads(line) for line in (tmp_path / "flight.jsonl").read_text().splitlines()]
+    kinds = [r["event"] for r in log]
+    assert kinds.index("in_control") < kinds.index("arrived") < kinds.index("landed")
+
+
+class Leaver:
+    """A policy that always flies toward one wall (or up): it tries to leave the area."""
+
+    def __init__(self, action: int) -> None:
+        self.action = action
+
+    def act(
+        self, obs: np.ndarray, generator: torch.Generator, greedy: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array([self.action]), np.zeros(1), np.zeros(1)
+
+
+def run_agent(sim: Sim, policy: Any, seconds: float, **opts: Any) -> tuple[Agent, dict[str, Any]]:
+    link = MavlinkLink(sim.url(), sim.mission)
+    options = FlyOptions(
+        decision_period_s=sim.mission.episode.decision_period,
+        takeoff_altitude=sim.mission.swarm.start_altitude,
+        time_limit_s=seconds,
+        end="hold",
+        **opts,
+    )
+    agent = Agent(link, sim.mission, options, policy=policy)
+    try:
+        return agent, agent.run()
+    finally:
+        link.close()
+
+
+def leave_flights(flavour: str, directions: list[np.ndarray], seed: int) -> list[float]:
+    """Fly a leaving policy once per direction (each from a new map); fence excursions."""
+    from companion.actions import DIRECTIONS
+
+    crossings = []
+    for i, direction in enumerate(directions):
+        action = int(np.argmax(DIRECTIONS @ direction))
+        # At speedup 10 (a 3 s GUID_TIMEOUT is 0.3 s of wall time): the clock is the vehicle's.
+        sim = Sim(flavour, seed=seed + i, speedup=10.0)
+        try:
+            _, summary = run_agent(sim, Leaver(action), seconds=30.0)
+        finally:
+            sim.server.stop()
+        assert summary["interventions"].get("geofence", 0) >= 1, summary
+        crossings.append(summary["max_fence_excursion_m"])
+    return crossings
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_the_geofence_is_never_crossed_by_a_policy_that_tries_to_leave(flavour: str) -> None:
+    directions = [np.array(v, float) for v in ((1, 0, 1), (-1, -1, 0), (0, 1, -1))]
+    assert leave_flights(flavour, directions, seed=20) == [0.0] * 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_the_geofence_holds_over_many_randomized_flights(flavour: str) -> None:
+    rng = np.random.default_rng(11)
+    directions = [rng.normal(size=3) for _ in range(12)]
+    assert leave_flights(flavour, directions, seed=100) == [0.0] * 12
+
+
+def wait_event(agent: Agent, kind: str, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while not any(e["event"] == kind for e in agent.events):
+        assert time.monotonic() < end, f"no {kind} event"
+        time.sleep(0.02)
+
+
+def start_agent(
+    sim: Sim, policy: Any, seconds: float
+) -> tuple[Agent, dict[str, Any], threading.Thread]:
+    link = MavlinkLink(sim.url(), sim.mission)
+    options = FlyOptions(
+        decision_period_s=sim.mission.episode.decision_period,
+        takeoff_altitude=sim.mission.swarm.start_altitude,
+        time_limit_s=seconds,
+        end="hold",
+    )
+    agent = Agent(link, sim.mission, options, policy=policy)
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out.update(agent.run())
+        finally:
+            link.close()
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return agent, out, thread
+
+
+def test_operator_override_stops_the_commanding_for_good(sim: Sim) -> None:
+    from companion.actions import DIRECTIONS
+
+    east = int(np.argmax(DIRECTIONS @ np.array([1.0, 0.0, 0.0])))
+    agent, summary, thread = start_agent(sim, Leaver(east), seconds=60.0)
+    wait_event(agent, "in_control")
+    time.sleep(0.3)
+    gcs = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{sim.ports.udp_server(0)}", source_system=255, source_component=190
+    )
+    hold = ("AUTO.LOITER", (4, 3)) if sim.flavour == "px4" else ("LOITER", (5, 0))
+    flag = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for _ in range(3):
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+        gcs.mav.command_long_send(
+            1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, flag, *hold[1], 0, 0, 0, 0
+        )
+        time.sleep(0.05)
+    overridden = time.monotonic()
+    thread.join(20)
+
+    assert summary["end_reason"] == "operator_override"
+    assert summary["interventions"]["operator_override"] == 1
+    last_setpoint = agent._shared.sent_wall[-1]
+    assert last_setpoint - overridden < 0.5  # it stopped at once
+    time.sleep(1.0)
+    assert sim.mode() == hold[0]  # and never took control back
+    gcs.close()
+
+
+def test_link_loss_stops_commanding(sim: Sim) -> None:
+    agent, summary, thread = start_agent(sim, None, seconds=60.0)
+    wait_event(agent, "in_control")
+    sim.server.stop()
+    lost = time.monotonic()
+    thread.join(20)
+
+    assert summary["end_reason"] == "link_lost"
+    assert agent._shared.sent_wall[-1] - lost < 3.0 / SPEEDUP + 1.0
+
+
+class NaNPolicy:
+    def act(
+        self, obs: np.ndarray, generator: torch.Generator, greedy: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array([3]), np.full(1, np.nan), np.full(1, np.nan)
+
+
+def test_a_policy_giving_nan_makes_the_vehicle_hold(sim: Sim) -> None:
+    agent, summary = run_agent(sim, NaNPolicy(), seconds=8.0)
+
+    assert summary["end_reason"] == "time_limit"
+    assert summary["interventions"]["policy_error"] >= 5
+    decisions = [e for e in agent.events if e["event"] == "decision"]
+    assert decisions == []  # no decision was ever flown
+    speed = np.linalg.norm(sim.server.world.state.velocities[0][:2])
+    assert speed < 0.2
+
+
+def test_learns_on_board_and_federates_with_a_real_server(tmp_path: Path) -> None:
+    mission = load_mission("quick", RULES)
+    sim = Sim("px4", mission=mission)
+    from companion.flight import perception_config
+
+    obs_dim = perception_config(mission, 1.0).state_size
+    init = tmp_path / "init.safetensors"
+    save_file(init, make_policy(mission, 1, obs_dim, seed=0).get_weights(0))
+    server = LocalServer(
+        tmp_path / "fed",
+        mission="quick",
+        init_model=init,
+        clients=1,
+        overrides=["federation.server.mode=async", "federation.server.async_buffer=1"],
+    ).start()
+    try:
+        ckpt = str(tmp_path / "ckpt.safetensors")
+        summary = fly(
+            sim, tmp_path, "--learn", "--fedserver", server.url, "--client-id", "uav1",
+            "--time-limit", "45", "--end", "hold", "--checkpoint", ckpt,
+        )  # fmt: skip
+        status = FedClient(server.url, "uav1").status()
+    finally:
+        server.stop()
+        sim.server.stop()
+
+    learning = summary["learning"]
+    assert learning["updates"] >= 1 and learning["uploads"] >= 1
+    assert status["accepted"] >= 1 and status["version"] >= 1
+    assert learning["globals_adopted"] >= 1 and learning["global_version"] >= 1
+    assert (tmp_path / "ckpt.safetensors").exists()
+    # The control loop kept its rate while PPO updates ran beside it.
+    assert summary["setpoint_rate_hz"] >= 5.0
+    assert summary["max_fence_excursion_m"] == 0.0
