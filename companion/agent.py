@@ -50,6 +50,7 @@ from companion.perception import (
     sensed_gradient,
 )
 from companion.safety import obstacle_filter, separation_filter
+from companion.virtual_gas import VirtualGas
 from missions import Mission
 from sim_vehicle import sensor_offsets
 from sim_vehicle.plume import arrival_concentration, make_plume
@@ -144,6 +145,7 @@ class Agent:
         *,
         policy: PolicyLike | None = None,
         learner: OnboardLearner | None = None,
+        virtual_gas: VirtualGas | None = None,
         log_file: Path | None = None,
         seed: int = 0,
     ) -> None:
@@ -152,6 +154,7 @@ class Agent:
         self.opt = options
         self.policy = policy
         self.learner = learner
+        self.virtual_gas = virtual_gas
         self.cfg = PerceptionConfig(
             sensor_offsets=sensor_offsets(mission.sensors),
             uav_radius=mission.swarm.uav_radius,
@@ -231,7 +234,8 @@ class Agent:
         end = time.monotonic() + self.opt.ready_timeout_s
         while True:
             tel = self.link.telemetry()
-            if tel.pos_enu is not None and tel.home_set and tel.gas is not None:
+            has_gas = tel.gas is not None or self.virtual_gas is not None
+            if tel.pos_enu is not None and tel.home_set and has_gas:
                 break
             if time.monotonic() > end:
                 missing = [
@@ -239,7 +243,7 @@ class Agent:
                     for name, ok in (
                         ("position", tel.pos_enu is not None),
                         ("home", tel.home_set),
-                        ("gas readings", tel.gas is not None),
+                        ("gas readings", has_gas),
                     )
                     if not ok
                 ]
@@ -302,7 +306,6 @@ class Agent:
                 if tel.time_boot_ms >= next_ms:
                     break
                 time.sleep(0.002)
-            t_in = time.perf_counter()
             next_ms += int(period * 1000)
             elapsed_s = (tel.time_boot_ms - start_ms) / 1000.0
             if (
@@ -345,8 +348,9 @@ class Agent:
             wanted, logp, value = decided
             action = self._safety_rules(wanted, readings, tel)
             velocity = velocity_setpoints(np.array([action]), self.mission.episode.speed)[0]
-            self._command(velocity)
-            self._decision_lag_ms.append(1e3 * (time.perf_counter() - t_in))
+            self._command(velocity, send_now=True)
+            # Telemetry in (the position this decision used arrived) -> setpoint out.
+            self._decision_lag_ms.append(1e3 * (time.monotonic() - tel.received_wall))
             if self.learner is not None:
                 r = reward(
                     np.array([action]), readings.gas, np.zeros(1, bool), np.zeros(1, bool), self.cfg
@@ -435,25 +439,38 @@ class Agent:
         return int(chosen[0])
 
     def _readings(self, tel: Telemetry) -> LiveReadings:
-        assert tel.gas is not None
+        if self.virtual_gas is not None and tel.pos_enu is not None:
+            gas = self.virtual_gas.read(tel.pos_enu)
+        else:
+            assert tel.gas is not None
+            gas = tel.gas
         offset = tel.nearest_offset if tel.nearest_offset is not None else np.zeros(3)
         clearance = tel.nearest_clearance if tel.nearest_clearance is not None else math.inf
         return LiveReadings(
-            gas=tel.gas[None, :],
+            gas=gas[None, :],
             nearest_offset=offset[None, :],
             nearest_clearance=np.array([clearance]),
         )
 
     def _gas_age_s(self, tel: Telemetry) -> float:
+        if self.virtual_gas is not None:
+            return 0.0  # sampled at the reported position, which has its own staleness check
         if tel.gas_time_usec is None:
             return math.inf
         return max(0.0, tel.time_boot_ms / 1000.0 - tel.gas_time_usec / 1e6)
 
     # -- the setpoint thread ----------------------------------------------------------
 
-    def _command(self, velocity: np.ndarray) -> None:
+    def _command(self, velocity: np.ndarray, send_now: bool = False) -> None:
+        """The velocity the setpoint thread streams; ``send_now`` also sends it at once
+        (clipped like every setpoint), so a decision does not wait for the next tick."""
         with self._shared.lock:
             self._shared.velocity = np.asarray(velocity, dtype=np.float64)
+            commanding = self._shared.commanding
+        if send_now and commanding:
+            tel = self.link.telemetry()
+            if tel.pos_enu is not None:
+                self.link.send_velocity_enu(self._limit(np.asarray(velocity, float), tel))
 
     def _stop_reason(self) -> str | None:
         with self._shared.lock:

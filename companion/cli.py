@@ -120,6 +120,12 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--client-id", default=None, help="federation client id (default uav<sysid>)")
     f.add_argument("--token-file", type=Path, help="file holding this UAV's bearer token")
     f.add_argument("--checkpoint", type=Path, help="keep the learned model here; resume from it")
+    f.add_argument(
+        "--gas",
+        choices=("mavlink", "virtual"),
+        default="mavlink",
+        help="gas from the vehicle's payload messages, or a virtual sensor on the mission's plume",
+    )
     f.add_argument("--signing-key", type=Path, help="file with the 32-byte MAVLink 2 key")
     f.add_argument("--end", choices=("land", "rtl", "hold"), default="land")
     f.add_argument("--setpoint-rate", type=float, default=10.0, help="vehicle Hz, >= 5")
@@ -329,7 +335,22 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             learner = OnboardLearner(
                 policy, mission, federation=background, checkpoint=args.checkpoint
             )
-        agent = Agent(link, mission, options, policy=policy, learner=learner, log_file=args.log)
+        virtual = None
+        if args.gas == "virtual":
+            import numpy as np
+
+            from companion.virtual_gas import VirtualGas
+
+            virtual = VirtualGas(mission, np.random.default_rng(0))
+        agent = Agent(
+            link,
+            mission,
+            options,
+            policy=policy,
+            learner=learner,
+            virtual_gas=virtual,
+            log_file=args.log,
+        )
         summary = agent.run()
     finally:
         if learner is not None:

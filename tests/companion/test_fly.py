@@ -293,3 +293,26 @@ def test_learns_on_board_and_federates_with_a_real_server(tmp_path: Path) -> Non
     # The control loop kept its rate while PPO updates ran beside it.
     assert summary["setpoint_rate_hz"] >= 5.0
     assert summary["max_fence_excursion_m"] == 0.0
+
+
+def test_virtual_gas_flies_a_vehicle_that_has_no_gas_sensor(tmp_path: Path) -> None:
+    fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
+    mission = load_mission("quick", fixed)
+    sim = Sim("ardupilot", mission=mission)
+    sim.server.stop()  # restart it without a payload: no GAS message on the wire
+    sim.server = MavlinkServer(
+        mission, n_vehicles=1, flavour="ardupilot", speedup=SPEEDUP, ports=sim.ports, payload_rate=0
+    )
+    sim.server.start()
+    try:
+        summary = fly(
+            sim, tmp_path, "--policy", "gradient", "--gas", "virtual",
+            "--set", "world.sources=[{position: [12.0, -8.0], height: 12.0}]",
+        )  # fmt: skip
+    finally:
+        sim.server.stop()
+
+    assert summary["reached_source"], summary
+    arrived = np.array(summary["arrived_position_enu"])
+    virtual_source = np.array([12.0, -8.0, 12.0])
+    assert np.linalg.norm(arrived - virtual_source) <= mission.episode.success_threshold
