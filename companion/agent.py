@@ -302,10 +302,9 @@ class Agent:
                 stop = self._stop_reason()
                 if stop is not None:
                     return self._seconds(arrived_ms, start_ms), stop
-                tel = link.telemetry()
-                if tel.time_boot_ms >= next_ms:
+                if link.wait_position(next_ms, timeout=0.05):
+                    tel = link.telemetry()
                     break
-                time.sleep(0.002)
             next_ms += int(period * 1000)
             elapsed_s = (tel.time_boot_ms - start_ms) / 1000.0
             if (

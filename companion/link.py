@@ -171,6 +171,7 @@ class MavlinkLink:
             self._conn.setup_signing(key, sign_outgoing=True)
         self._send_lock = threading.Lock()
         self._state_lock = threading.Lock()
+        self._position_cond = threading.Condition(self._state_lock)
         self._acks: dict[int, tuple[threading.Event, list[int]]] = {}
         self._stop = threading.Event()
         self.target_system = target_system
@@ -243,6 +244,12 @@ class MavlinkLink:
         return (time.monotonic() - wall) * self.speedup
 
     # -- telemetry --------------------------------------------------------------------
+
+    def wait_position(self, after_ms: int, timeout: float) -> bool:
+        """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or
+        ``timeout`` wall seconds passed (False). Wakes the moment the message is parsed."""
+        with self._position_cond:
+            return self._position_cond.wait_for(lambda: self._boot_ms >= after_ms, timeout)
 
     def telemetry(self) -> Telemetry:
         dec = self.decoder
@@ -458,6 +465,7 @@ class MavlinkLink:
                 self._received = now
                 self._boot_ms = int(msg.time_boot_ms)
                 self._clock.append((now, self._boot_ms))
+                self._position_cond.notify_all()
                 while len(self._clock) > 2 and now - self._clock[0][0] > 5.0:
                     self._clock.pop(0)
             elif kind == "HOME_POSITION":
