@@ -249,7 +249,7 @@ class Agent:
                 ]
                 raise LinkError(f"not ready: no {', '.join(missing)}")
             if not tel.home_set:
-                self.link.command(MAV.MAV_CMD_GET_HOME_POSITION, check=False, retries=0)
+                self.link.request_home()
             time.sleep(0.05)
         self._event("ready", position=_r(tel.pos_enu))
 

@@ -131,6 +131,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--setpoint-rate", type=float, default=10.0, help="vehicle Hz, >= 5")
     f.add_argument("--time-limit", type=float, default=None, help="vehicle s of search")
     f.add_argument("--no-arm", action="store_true", help="wait for the pilot to arm")
+    f.add_argument(
+        "--ready-timeout", type=float, default=60.0, help="wall s to wait for the autopilot"
+    )
     f.add_argument("--log", type=Path, help="flight log, JSON lines")
     f.add_argument("--summary", type=Path, help="write the summary JSON here")
     _add_set(f)
@@ -316,6 +319,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         else ep.max_steps * ep.decision_period,
         end=args.end,
         arm=not args.no_arm,
+        ready_timeout_s=args.ready_timeout,
     )
     link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
     learner = None

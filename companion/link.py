@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -152,6 +153,11 @@ class MavlinkLink:
         self.frame = GeodeticFrame(
             mission.area.origin.lat, mission.area.origin.lon, mission.area.origin.alt
         )
+        # MAVLink 2 from the first byte. Without this pymavlink starts on MAVLink 1 and
+        # swaps in a fresh MAVLink 2 parser when the first v2 frame arrives, which drops
+        # the signing set-up (found by tests/companion/test_fly.py's signing test).
+        os.environ["MAVLINK20"] = "1"
+        mavutil.set_dialect("ardupilotmega")
         self._conn = mavutil.mavlink_connection(
             url,
             baud=baud,
@@ -161,7 +167,6 @@ class MavlinkLink:
             # pymavlink's reconnect blocks inside write(); a control loop cannot wait on it.
             autoreconnect=False,
         )
-        self._conn.mav.WIRE_PROTOCOL_VERSION = "2.0"
         if signing_key is not None:
             key = signing_key.read_bytes().strip()
             if len(key) != 32:
@@ -220,9 +225,14 @@ class MavlinkLink:
 
     def request_streams(self) -> None:
         """Ask for every message the companion uses at its rate (vehicle Hz)."""
+        # Sent without waiting for each ACK (MAVSDK does the same): the wait for position,
+        # home and gas that follows is the real check, and it names what is missing.
         for name, hz in STREAMS_HZ.items():
             msg_id = getattr(MAV, f"MAVLINK_MSG_ID_{name}")
-            self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, check=False)
+            params = [float(msg_id), 1e6 / hz, 0.0, 0.0, 0.0, 0.0, 0.0]
+            self._send(
+                "command_long_send", self._sys(), 1, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 0, *params
+            )
         if self.flavour == "ardupilot":
             for stream, hz in _ARDUPILOT_DATA_STREAMS:
                 self._send("request_data_stream_send", self._sys(), 1, stream, hz, 1)
@@ -319,6 +329,12 @@ class MavlinkLink:
         if check and result != MAV.MAV_RESULT_ACCEPTED:
             raise LinkError(f"command {cmd}: refused with MAV_RESULT {result}")
         return result
+
+    def request_home(self) -> None:
+        """GET_HOME_POSITION, not waiting for its ACK (the HOME_POSITION is the answer)."""
+        self._send(
+            "command_long_send", self._sys(), 1, MAV.MAV_CMD_GET_HOME_POSITION, 0, *([0.0] * 7)
+        )
 
     def set_mode(self, name: str) -> None:
         """DO_SET_MODE with the flavour's encoding of ``name`` (``LinkError`` if refused)."""

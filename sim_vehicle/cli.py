@@ -14,6 +14,7 @@ import contextlib
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from missions import MissionError, load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan
@@ -38,6 +39,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ports=ports,
             seed=args.seed,
             payload_rate=args.payload_rate,
+            signing_key=_read_key(args.signing_key) if args.signing_key else None,
         )
         asyncio.run(_serve(server, args.duration))
     except (MissionError, ValueError, OSError) as exc:
@@ -101,6 +103,12 @@ def _parser() -> argparse.ArgumentParser:
         help="vehicle i answers UDP on P + i (or off)",
     )
     p.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        help="file with a 32-byte MAVLink 2 signing key: sign every frame, refuse unsigned ones",
+    )
+    p.add_argument(
         "--payload-rate",
         type=float,
         default=5.0,
@@ -110,3 +118,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("-v", "--verbose", action="store_true", help="log bad input and events")
     return p
+
+
+def _read_key(path: Path) -> bytes:
+    key = path.read_bytes().strip()
+    if len(key) != 32:
+        raise ValueError(f"{path}: a MAVLink 2 signing key is 32 bytes, got {len(key)}")
+    return key

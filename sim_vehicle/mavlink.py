@@ -140,6 +140,8 @@ class LinkCounters:
     """Garbage, truncated or corrupt input (pymavlink BAD_DATA or parser errors)."""
     mavlink1: int = 0
     """MAVLink 1 frames (dropped: the simulator speaks MAVLink 2 only)."""
+    bad_signature: int = 0
+    """With signing on: unsigned or wrongly signed frames (dropped)."""
     handler_errors: int = 0
     """Messages whose handling raised (logged, dropped)."""
     dropped_out: int = 0
@@ -207,18 +209,30 @@ class SimWorld:
 class _Link:
     """One way to reach a client: a TCP connection or a UDP peer, with its own parser."""
 
-    def __init__(self, send: Callable[[bytes], None], name: str) -> None:
+    def __init__(
+        self, send: Callable[[bytes], None], name: str, signing_key: bytes | None = None
+    ) -> None:
         self.send_bytes = send
         self.name = name
-        self.parser = _new_parser()
+        self.signing_key = signing_key
+        self.parser = _new_parser(signing_key)
         self.has_layout = False
         """Whether this link has been sent the payload's sensor layout."""
 
 
-def _new_parser() -> mavlink.MAVLink:
+def _new_parser(signing_key: bytes | None = None) -> mavlink.MAVLink:
     parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
     parser.robust_parsing = True
+    if signing_key is not None:
+        # pymavlink then checks every frame's signature (and its timestamp against replay);
+        # with no allow_unsigned_callback an unsigned frame is refused too.
+        parser.signing.secret_key = signing_key
     return parser
+
+
+def _signing_timestamp() -> int:
+    """MAVLink 2 signing time: 10 µs units since 2015-01-01 00:00 UTC."""
+    return int((time.time() - 1420070400) * 100_000)
 
 
 @dataclass
@@ -252,7 +266,11 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
             if len(self.peers) >= MAX_UDP_PEERS:
                 oldest = next(a for a in self.peers if a != self.fixed)
                 self.vehicle.links.remove(self.peers.pop(oldest))
-            link = _Link(lambda data: self._sendto(data, addr), f"udp {addr[0]}:{addr[1]}")
+            link = _Link(
+                lambda data: self._sendto(data, addr),
+                f"udp {addr[0]}:{addr[1]}",
+                self.server.signing_key,
+            )
             self.peers[addr] = link
             self.vehicle.links.append(link)
         return link
@@ -283,8 +301,14 @@ class MavlinkServer:
         ports: PortPlan | None = None,
         seed: int = 0,
         payload_rate: float = PAYLOAD_RATE,
+        signing_key: bytes | None = None,
     ) -> None:
         n = mission.swarm.n_uavs if n_vehicles is None else n_vehicles
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing_key: a MAVLink 2 key is 32 bytes, got {len(signing_key)}")
+        self.signing_key = signing_key
+        """With a key, every frame out is signed, and unsigned or wrongly signed frames in
+        are dropped (``LinkCounters.bad_signature``)."""
         if not 1 <= n <= 254:
             raise ValueError(f"n_vehicles: expected 1..254 (one MAVLink system id each), got {n}")
         if not speedup > 0:
@@ -312,7 +336,12 @@ class MavlinkServer:
                 max_altitude=mission.area.altitude.max,
                 max_accel=mission.safety.max_accel,
             )
-            self.vehicles.append(_Vehicle(i, Autopilot(config)))
+            autopilot = Autopilot(config)
+            if signing_key is not None:
+                autopilot.mav.signing.secret_key = signing_key
+                autopilot.mav.signing.sign_outgoing = True
+                autopilot.mav.signing.timestamp = _signing_timestamp()
+            self.vehicles.append(_Vehicle(i, autopilot))
         self.now = 0.0
         """Vehicle-clock seconds since start."""
         self.payload_rate = payload_rate
@@ -439,7 +468,7 @@ class MavlinkServer:
         if task is not None:
             self._client_tasks.add(task)
             task.add_done_callback(self._client_tasks.discard)
-        link = _Link(send, f"tcp {peer}")
+        link = _Link(send, f"tcp {peer}", self.signing_key)
         vehicle.links.append(link)
         vehicle.counters.clients += 1
         self._writers.add(writer)
@@ -465,12 +494,16 @@ class MavlinkServer:
             messages = link.parser.parse_buffer(data) or []
         except Exception as exc:  # pymavlink raises on some malformed input even when robust
             counters.bad_data += 1
-            link.parser = _new_parser()
+            link.parser = _new_parser(link.signing_key)
             self._log_bad(vehicle, f"parser error on {link.name}: {exc}")
             return
         autopilot = vehicle.autopilot
         for msg in messages:
             if msg.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(msg, "reason", "")):
+                    counters.bad_signature += 1
+                    self._log_bad(vehicle, f"unsigned or badly signed frame on {link.name}")
+                    continue
                 counters.bad_data += 1
                 self._log_bad(vehicle, f"bad data on {link.name}")
                 continue

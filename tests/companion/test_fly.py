@@ -316,3 +316,35 @@ def test_virtual_gas_flies_a_vehicle_that_has_no_gas_sensor(tmp_path: Path) -> N
     arrived = np.array(summary["arrived_position_enu"])
     virtual_source = np.array([12.0, -8.0, 12.0])
     assert np.linalg.norm(arrived - virtual_source) <= mission.episode.success_threshold
+
+
+@pytest.mark.parametrize("key", ["right", "wrong", "none"])
+def test_message_signing_lets_only_the_right_key_fly(tmp_path: Path, key: str) -> None:
+    secret = bytes(range(32))
+    sim = Sim("ardupilot")
+    sim.server.stop()
+    sim.server = MavlinkServer(
+        sim.mission, n_vehicles=1, flavour="ardupilot", speedup=SPEEDUP, ports=sim.ports,
+        seed=3, signing_key=secret,
+    )  # fmt: skip
+    sim.server.start()
+    args: list[str] = ["--policy", "gradient", "--ready-timeout", "5"]
+    if key != "none":
+        key_file = tmp_path / "key"
+        key_file.write_bytes(secret if key == "right" else bytes(32))
+        args += ["--signing-key", str(key_file)]
+    try:
+        summary = fly(sim, tmp_path, *args)
+        refused = sim.server.counters(0).bad_signature
+    finally:
+        sim.server.stop()
+
+    if key == "right":
+        assert summary["reached_source"] and summary["exit_code"] == 0
+        assert refused == 0
+    else:
+        # No key: telemetry is readable but every command is refused. A wrong key: the
+        # companion refuses the vehicle's frames too. Either way nothing is flown.
+        assert summary["exit_code"] == 1 and summary["end_reason"].startswith("link_error")
+        assert summary["setpoint_rate_hz"] == 0.0
+        assert refused > 0
