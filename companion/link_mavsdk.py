@@ -1,0 +1,877 @@
+"""The companion's link to its flight controller through MAVSDK-Python 4.x (native binding).
+
+``MavsdkLink`` offers the same interface as ``companion.link.MavlinkLink`` (the pymavlink
+backend), so the same ``companion.agent.Agent`` flies a vehicle through either. It reuses
+that module's ``Telemetry``, ``LinkError``, ``Flavour`` and mode names.
+
+MAVSDK's asyncio API runs on a private event loop in a background thread. Subscriptions
+(position, velocity, armed, flight mode, landed state, battery, home, health, status text,
+connection state) write a lock-protected state; every method is a synchronous wrapper that
+waits for its coroutine with a timeout and turns a refusal or a timeout into ``LinkError``.
+
+What MAVSDK's plugins give and what they do not (checked against MAVSDK-Python 4.1.0):
+
+- Position, velocity, armed, landed state, battery, home: telemetry plugin.
+- Flight mode: MAVSDK's ``FlightMode`` is PX4's vocabulary. It is mapped back to our names
+  (``companion.link.ARDUPILOT_MODES`` / ``PX4_MODES``): for ArduPilot GUIDED shows as
+  OFFBOARD (-> ``GUIDED``), LOITER (and BRAKE) as HOLD (-> ``LOITER``), RTL as
+  RETURN_TO_LAUNCH; for PX4 HOLD -> ``AUTO.LOITER`` and so on. ``custom_mode`` is the
+  HEARTBEAT's own when raw messages are on (below), else the number of the mapped name.
+- The vehicle clock and the payload: no plugin exposes ``time_boot_ms`` (telemetry's
+  ``unix_epoch_time`` is SYSTEM_TIME's wall clock, which a SITL at a speedup does not run
+  at its own rate) and none decodes ``DEBUG_FLOAT_ARRAY`` (the gas readings). The 4.x
+  binding has the **MavlinkDirect** plugin, which hands over any received message as JSON
+  (NaN arrives as ``null``). With ``raw_messages=True`` (the default) the link subscribes
+  to HEARTBEAT, GLOBAL_POSITION_INT and the payload messages (docs/payload.md): the clock
+  is GLOBAL_POSITION_INT's ``time_boot_ms`` and its rate against the wall (``speedup``), as
+  in ``MavlinkLink``; the payload goes through ``sim_vehicle.payload.PayloadDecoder``; the
+  heartbeat time is the last autopilot HEARTBEAT's. ``command()`` (COMMAND_LONG, waiting
+  for the ACK) and ``request_home()`` (GET_HOME_POSITION, not waiting) go through
+  MavlinkDirect too.
+- Without raw messages (``raw_messages=False``, or a MAVSDK without MavlinkDirect): no
+  gas (``Telemetry.gas`` stays None; fly with the agent's virtual gas sensor), no vehicle
+  clock: ``speedup`` is the constructor's ``speedup`` (1.0 if not given) and
+  ``time_boot_ms`` is synthesized as wall time since the link started x speedup, so the
+  caller must pass the SITL's real speedup. The heartbeat time is then the last time
+  MAVSDK said the system was connected (it declares a vehicle lost after 3 s of silence),
+  refreshed by every telemetry update while connected. ``command()`` accepts only
+  MAV_CMD_GET_HOME_POSITION and ``request_home()`` does nothing (MAVSDK asks for home by
+  itself until it has one).
+
+Setpoints: ``send_velocity_enu`` hands the newest velocity to a sender task on the loop and
+returns at once (never blocks, never raises); the task calls ``offboard.set_velocity_ned``.
+MAVSDK then re-sends that setpoint at 20 Hz (wall) by itself until ``offboard.stop()``, so a
+companion that stops sending would not trigger the autopilot's own setpoint-loss failsafe
+(PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT). The link stands in for it: when no setpoint
+has come from the caller for ``setpoint_timeout_s`` vehicle seconds and the vehicle is
+still in the control mode, it calls ``offboard.stop()`` (PX4 AUTO.LOITER, ArduCopter BRAKE),
+which ends MAVSDK's re-sending. If the vehicle has left the control mode (an operator took
+over), it is left alone.
+
+Modes: the control mode (OFFBOARD / GUIDED) is ``offboard.start()`` after a first setpoint
+(ArduPilot on the ground, before any setpoint: DO_SET_MODE through MavlinkDirect, so that
+no setpoint stream runs during the takeoff); LOITER / AUTO.LOITER ``action.hold()``; RTL /
+AUTO.RTL ``action.return_to_launch()``; LAND / AUTO.LAND ``action.land()``. ``takeoff``:
+``action.set_takeoff_altitude`` then ``action.takeoff()`` (for ArduPilot MAVSDK switches to
+GUIDED itself). ``request_streams``: ArduPilot's MAV1_* stream rates through the param
+plugin (its defaults are 0; MAVSDK does not ask); PX4's telemetry rates through
+``telemetry.set_rate_*``.
+
+MAVSDK has no MAVLink signing: there is no ``signing_key``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import AsyncIterator, Callable, Coroutine
+from typing import Any, TypeVar
+
+import numpy as np
+
+from companion.link import (
+    ARDUPILOT_MODES,
+    MAV,
+    PX4_MODES,
+    Flavour,
+    LinkError,
+    Telemetry,
+)
+from missions import Mission
+from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
+
+__all__ = ["MavsdkLink", "flight_mode_name"]
+
+log = logging.getLogger("companion.link_mavsdk")
+
+T = TypeVar("T")
+
+ARDUPILOT_STREAMS = {"MAV1_EXT_STAT": 2, "MAV1_POSITION": 10, "MAV1_EXTRA1": 5, "MAV1_EXTRA3": 2}
+"""ArduPilot stream rates (Hz) set through the param plugin: SYS_STATUS, GLOBAL_POSITION_INT
+and LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE."""
+
+PX4_RATES_HZ = {"position": 10.0, "velocity_ned": 10.0, "battery": 1.0, "landed_state": 2.0}
+"""PX4 telemetry rates (Hz) set through ``telemetry.set_rate_*`` (failures are logged only)."""
+
+RAW_MESSAGES = (
+    "HEARTBEAT",
+    "GLOBAL_POSITION_INT",
+    "DEBUG_FLOAT_ARRAY",
+    "NAMED_VALUE_FLOAT",
+    "DISTANCE_SENSOR",
+    "ATTITUDE",
+    "ADSB_VEHICLE",
+)
+"""What the link takes through MavlinkDirect: the autopilot's heartbeat and clock, and the
+payload (docs/payload.md; ATTITUDE turns the nearest-object direction)."""
+
+# MAVSDK FlightMode (by name) -> our mode names, per flavour.
+_PX4_FROM_MAVSDK = {
+    "READY": "AUTO.READY",
+    "TAKEOFF": "AUTO.TAKEOFF",
+    "HOLD": "AUTO.LOITER",
+    "MISSION": "AUTO.MISSION",
+    "RETURN_TO_LAUNCH": "AUTO.RTL",
+    "LAND": "AUTO.LAND",
+    "OFFBOARD": "OFFBOARD",
+    "FOLLOW_ME": "AUTO.FOLLOW_TARGET",
+    "MANUAL": "MANUAL",
+    "ALTCTL": "ALTCTL",
+    "POSCTL": "POSCTL",
+    "ACRO": "ACRO",
+    "STABILIZED": "STABILIZED",
+    "RATTITUDE": "RATTITUDE",
+}
+_ARDUPILOT_FROM_MAVSDK = {
+    "OFFBOARD": "GUIDED",
+    "HOLD": "LOITER",
+    "RETURN_TO_LAUNCH": "RTL",
+    "LAND": "LAND",
+    "MISSION": "AUTO",
+    "TAKEOFF": "GUIDED",
+    "FOLLOW_ME": "FOLLOW",
+    "MANUAL": "STABILIZE",
+    "STABILIZED": "STABILIZE",
+    "ALTCTL": "ALT_HOLD",
+    "POSCTL": "POSHOLD",
+    "ACRO": "ACRO",
+}
+
+_MAV_TYPE_OF_VEHICLE = {"MULTICOPTER": 2, "FIXED_WING": 1, "ROVER": 10, "SUBMARINE": 12}
+"""MAVSDK's Vehicle -> a MAV_TYPE, used only until the raw HEARTBEAT gives the real one."""
+
+_log_forwarding = False
+
+
+def flight_mode_name(flavour: Flavour, flight_mode: str) -> str:
+    """Our name of the mode MAVSDK calls ``flight_mode`` (a ``FlightMode`` member's name)."""
+    table = _PX4_FROM_MAVSDK if flavour == "px4" else _ARDUPILOT_FROM_MAVSDK
+    return table.get(flight_mode, flight_mode)
+
+
+def _custom_mode_of(flavour: Flavour, name: str) -> int:
+    if flavour == "ardupilot":
+        return ARDUPILOT_MODES.get(name, 0)
+    main, sub = PX4_MODES.get(name, (0, 0))
+    return main << 16 | sub << 24
+
+
+class _Raw:
+    """A MavlinkDirect message as the attribute object ``PayloadDecoder.handle`` reads."""
+
+    def __init__(self, message: Any) -> None:
+        self._type = str(message.message_name)
+        self._src = int(message.system_id)
+        fields = json.loads(message.fields_json)
+        for key, value in fields.items():
+            if isinstance(value, list):
+                value = [math.nan if v is None else v for v in value]
+            elif value is None:
+                value = math.nan
+            setattr(self, key, value)
+
+    def __getattr__(self, name: str) -> Any:  # the message's fields, set in __init__
+        raise AttributeError(f"{self.__dict__.get('_type')} has no field {name}")
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_srcSystem(self) -> int:  # pymavlink's name
+        return self._src
+
+
+def _forward_mavsdk_logs() -> None:
+    """Route MAVSDK's own log lines into Python logging (once per process)."""
+    global _log_forwarding
+    if _log_forwarding:
+        return
+    try:
+        from mavsdk.logging import LogLevel, log_subscribe
+    except ImportError:
+        return
+    sink = logging.getLogger("companion.link_mavsdk.mavsdk")
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.DEBUG,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
+
+    def forward(level: Any, message: str, file: str | None, line: int) -> bool:
+        sink.log(levels.get(level, logging.INFO), "%s (%s:%s)", message, file, line)
+        return True
+
+    log_subscribe(forward)
+    _log_forwarding = True
+
+
+class MavsdkLink:
+    """One MAVSDK connection to one autopilot, driven from synchronous code.
+
+    ``url``: a MAVSDK connection URL (``udpin://127.0.0.1:14540`` for PX4 SITL,
+    ``tcpout://127.0.0.1:5760`` for ArduPilot SITL, ``serial:///dev/ttyACM0:57600``).
+    ``speedup``: vehicle seconds per wall second, fixed (None: measured from the vehicle
+    clock when raw messages give one, else 1.0). ``raw_messages``: use MavlinkDirect for
+    the clock, the payload, the heartbeat and ``command()`` (see the module docstring).
+    ``setpoint_timeout_s``: vehicle seconds without a setpoint from the caller after which
+    the link stops MAVSDK's offboard re-sending (None: the autopilot's own timeout,
+    COM_OF_LOSS_T or GUID_TIMEOUT, read in ``request_streams``, 1 s / 3 s until then;
+    ``math.inf``: never).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        mission: Mission,
+        *,
+        speedup: float | None = None,
+        raw_messages: bool = True,
+        setpoint_timeout_s: float | None = None,
+        call_timeout_s: float = 10.0,
+    ) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        if speedup is not None and not speedup > 0:
+            raise ValueError(f"speedup must be > 0, got {speedup}")
+        self.url = url
+        self.mission = mission
+        self.frame = GeodeticFrame(
+            mission.area.origin.lat, mission.area.origin.lon, mission.area.origin.alt
+        )
+        self._fixed_speedup = speedup
+        self._raw_wanted = raw_messages
+        self.raw_messages = False
+        """MavlinkDirect is subscribed (after ``wait_autopilot``)."""
+        self._setpoint_timeout_arg = setpoint_timeout_s
+        self.setpoint_timeout_s = 1.0 if setpoint_timeout_s is None else setpoint_timeout_s
+        """Vehicle seconds of caller silence before the watchdog stops the re-sending."""
+        self.call_timeout_s = call_timeout_s
+        self.flavour: Flavour | None = None
+        self.mav_type: int | None = None
+        self.target_system: int | None = None
+        self.decoder: PayloadDecoder | None = None
+        self.health_all_ok = False
+        self.send_errors = 0
+        self.bad_frames = 0
+        self.watchdog_stops = 0
+        self.offboard_renewals = 0
+        """How often the link stopped MAVSDK's setpoint re-sending for the caller."""
+
+        self._state_lock = threading.Lock()
+        self._position_cond = threading.Condition(self._state_lock)
+        self._t0 = time.monotonic()
+        self._pos: np.ndarray | None = None
+        self._vel: np.ndarray | None = None
+        self._rel_alt: float | None = None
+        self._received = 0.0
+        self._boot_ms = 0
+        self._raw_clock = False
+        self._clock: list[tuple[float, int]] = []
+        self._home = False
+        self._home_amsl: float | None = None
+        self._armed = False
+        self._mode = "UNKNOWN"
+        self._custom_mode = 0
+        self._raw_custom_mode: int | None = None
+        self._landed = 0
+        self._battery: int | None = None
+        self._heartbeat = 0.0
+        self._connected = False
+        self._texts: list[str] = []
+
+        # Setpoints: the newest from the caller, handed to the sender task.
+        self._setpoint: np.ndarray | None = None
+        self._setpoint_wall = 0.0
+        self._setpoint_boot_ms = 0
+        self._setpoint_event: asyncio.Event | None = None
+        self._streaming = False
+        """A setpoint has gone to MAVSDK since the last offboard.stop()."""
+        self._closed = False
+        self._vehicle_mav_type = 0
+
+        _forward_mavsdk_logs()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._run_loop, name="mavsdk-loop", daemon=True)
+        self._thread.start()
+        self._tasks: list[asyncio.Task[None]] = []
+
+        async def connect() -> Any:
+            config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+            mavsdk = Mavsdk(config)
+            await mavsdk.add_any_connection(url)
+            return mavsdk
+
+        try:
+            self._mavsdk = self._call("connect", connect())
+        except LinkError:
+            self._stop_loop()
+            raise
+        self._system: Any = None
+        self._telemetry: Any = None
+        self._action: Any = None
+        self._offboard: Any = None
+        self._param: Any = None
+        self._direct: Any = None
+
+    # -- the private loop -------------------------------------------------------------
+
+    def _run_loop(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._loop.run_forever()
+
+    def _call(self, what: str, coro: Coroutine[Any, Any, T], timeout: float | None = None) -> T:
+        """Run ``coro`` on the loop and wait for it; ``LinkError`` on failure or timeout."""
+        if self._closed:
+            coro.close()
+            raise LinkError(f"{what}: the link is closed")
+        limit = self.call_timeout_s if timeout is None else timeout
+        future = asyncio.run_coroutine_threadsafe(coro, self._loop)
+        try:
+            return future.result(limit)
+        except concurrent.futures.TimeoutError:
+            future.cancel()
+            raise LinkError(f"{what}: no answer within {limit:g} s") from None
+        except LinkError:
+            raise
+        except Exception as err:  # MAVSDK's ActionError, OffboardError, ParamError, ...
+            raise LinkError(f"{what}: {type(err).__name__}: {err}") from err
+
+    def _stop_loop(self) -> None:
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(2.0)
+
+    # -- lifecycle --------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the subscriptions and MAVSDK; the vehicle keeps its mode."""
+        if self._closed:
+            return
+
+        async def shutdown() -> None:
+            for task in self._tasks:
+                task.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            plugins = (self._direct, self._offboard, self._action, self._param, self._telemetry)
+            for plugin in plugins:
+                if plugin is not None:
+                    plugin.destroy()
+            self._mavsdk.destroy()
+
+        try:
+            self._call("close", shutdown(), timeout=5.0)
+        except LinkError as err:
+            log.warning("close: %s", err)
+        self._closed = True
+        self._stop_loop()
+
+    def wait_autopilot(self, timeout: float) -> Flavour:
+        """Wait for MAVSDK to discover an autopilot; returns its flavour (``LinkError`` if
+        none). Starts the subscriptions."""
+        if self.flavour is not None:
+            return self.flavour
+        end = time.monotonic() + timeout
+        system = self._call(
+            "first_autopilot", self._mavsdk.first_autopilot(timeout_s=timeout), timeout + 5.0
+        )
+        if system is None:
+            raise LinkError(f"{self.url}: no autopilot HEARTBEAT within {timeout:g} s")
+        self._call("subscribe", self._attach(system))
+        if self.raw_messages:  # the real MAV_TYPE comes with the first raw HEARTBEAT
+            deadline = min(end, time.monotonic() + 2.0)
+            while self.mav_type is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+        if self.mav_type is None:
+            self.mav_type = self._vehicle_mav_type
+        assert self.flavour is not None
+        return self.flavour
+
+    async def _attach(self, system: Any) -> None:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        self._system = system
+        autopilot = await system.autopilot_type()
+        vehicle = await system.vehicle_type()
+        self._vehicle_mav_type = _MAV_TYPE_OF_VEHICLE.get(getattr(vehicle, "name", ""), 0)
+        self.target_system = int(await system.get_system_id())
+        self._telemetry = TelemetryAsync(system)
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        self._param = ParamAsync(system)
+        with self._state_lock:
+            self._connected = bool(await system.is_connected())
+            self._heartbeat = time.monotonic()
+        self._setpoint_event = asyncio.Event()
+        tel = self._telemetry
+        spawn = self._spawn
+        spawn("position", tel.subscribe_position(), self._on_position)
+        spawn("velocity", tel.subscribe_velocity_ned(), self._on_velocity)
+        spawn("armed", tel.subscribe_armed(), self._on_armed)
+        spawn("flight_mode", tel.subscribe_flight_mode(), self._on_flight_mode)
+        spawn("landed_state", tel.subscribe_landed_state(), self._on_landed)
+        spawn("battery", tel.subscribe_battery(), self._on_battery)
+        spawn("home", tel.subscribe_home(), self._on_home)
+        spawn("health", tel.subscribe_health_all_ok(), self._on_health)
+        spawn("status_text", tel.subscribe_status_text(), self._on_status_text)
+        spawn("connection", system.is_connected_state(), self._on_connected)
+        if self._raw_wanted:
+            try:
+                from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+
+                self._direct = MavlinkDirectAsync(system)
+            except (ImportError, RuntimeError, ValueError) as err:
+                log.warning("no MavlinkDirect (%s): no gas, no vehicle clock", err)
+            else:
+                self.decoder = PayloadDecoder(self.frame, system_id=self.target_system)
+                for name in RAW_MESSAGES:
+                    spawn(f"raw {name}", self._direct.subscribe_message(name), self._on_raw)
+                self.raw_messages = True
+        self._tasks.append(asyncio.create_task(self._send_setpoints(), name="setpoints"))
+        # The flavour last: callers poll it.
+        flavour: Flavour = "px4" if getattr(autopilot, "name", "") == "PX4" else "ardupilot"
+        if self._setpoint_timeout_arg is None:
+            self.setpoint_timeout_s = 1.0 if flavour == "px4" else 3.0
+        self.flavour = flavour
+
+    def _spawn(self, what: str, stream: AsyncIterator[Any], handle: Callable[[Any], None]) -> None:
+        async def consume() -> None:
+            try:
+                async for value in stream:
+                    try:
+                        handle(value)
+                    except (ValueError, TypeError, AttributeError, KeyError) as err:
+                        self.bad_frames += 1
+                        if self.bad_frames <= 3:
+                            log.warning("dropped %s: %s: %s", what, type(err).__name__, err)
+            finally:
+                await stream.aclose()  # type: ignore[attr-defined]
+
+        self._tasks.append(asyncio.create_task(consume(), name=what))
+
+    def request_streams(self) -> None:
+        """ArduPilot: the MAV1_* stream rates (param plugin). PX4: telemetry rates."""
+        self._require()
+        if self._setpoint_timeout_arg is None:
+            name = "GUID_TIMEOUT" if self.flavour == "ardupilot" else "COM_OF_LOSS_T"
+            try:
+                value = self._call(f"get {name}", self._param.get_param_float(name), 3.0)
+            except LinkError as err:
+                log.info("%s: the setpoint watchdog keeps %g s", err, self.setpoint_timeout_s)
+            else:
+                if math.isfinite(value) and value > 0:
+                    self.setpoint_timeout_s = float(value)
+        if self.flavour == "ardupilot":
+            for name, hz in ARDUPILOT_STREAMS.items():
+                self._call(f"set {name}", self._param.set_param_int(name, hz))
+            return
+        for name, rate in PX4_RATES_HZ.items():
+            try:
+                self._call(f"set_rate_{name}", getattr(self._telemetry, f"set_rate_{name}")(rate))
+            except LinkError as err:
+                log.info("%s (MAVSDK's defaults stay)", err)
+
+    def _require(self) -> None:
+        if self._system is None:
+            raise LinkError("no autopilot yet: call wait_autopilot first")
+
+    # -- subscriptions (on the loop) --------------------------------------------------
+
+    def _alive(self) -> None:
+        """Any update while connected: the fallback heartbeat time (no raw HEARTBEAT)."""
+        if not self.raw_messages and self._connected:
+            self._heartbeat = time.monotonic()
+
+    def _on_position(self, p: Any) -> None:
+        lla = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m)
+        if not all(math.isfinite(v) for v in lla):
+            return
+        pos = self.frame.to_enu([lla])[0]
+        now = time.monotonic()
+        speedup = self.speedup  # takes the lock itself
+        with self._position_cond:
+            self._pos = pos
+            self._rel_alt = float(p.relative_altitude_m)
+            self._received = now
+            if not self._raw_clock:
+                self._boot_ms = int((now - self._t0) * speedup * 1000.0)
+            self._alive()
+            self._position_cond.notify_all()
+
+    def _on_velocity(self, v: Any) -> None:
+        vel = np.array([v.east_m_s, v.north_m_s, -v.down_m_s], dtype=np.float64)
+        with self._state_lock:
+            self._vel = vel
+            self._alive()
+
+    def _on_armed(self, armed: Any) -> None:
+        with self._state_lock:
+            self._armed = bool(armed)
+            self._alive()
+
+    def _on_flight_mode(self, mode: Any) -> None:
+        flavour = self.flavour or "ardupilot"
+        name = flight_mode_name(flavour, getattr(mode, "name", str(mode)))
+        with self._state_lock:
+            self._mode = name
+            if self._raw_custom_mode is None:
+                self._custom_mode = _custom_mode_of(flavour, name)
+            self._alive()
+
+    def _on_landed(self, state: Any) -> None:
+        with self._state_lock:
+            self._landed = int(state)
+            self._alive()
+
+    def _on_battery(self, battery: Any) -> None:
+        pct = float(battery.remaining_percent)
+        with self._state_lock:
+            self._battery = round(pct) if math.isfinite(pct) and pct >= 0 else None
+            self._alive()
+
+    def _on_home(self, home: Any) -> None:
+        if not math.isfinite(home.absolute_altitude_m):
+            return
+        with self._state_lock:
+            self._home = True
+            self._home_amsl = float(home.absolute_altitude_m)
+
+    def _on_health(self, ok: Any) -> None:
+        self.health_all_ok = bool(ok)
+
+    def _on_status_text(self, text: Any) -> None:
+        with self._state_lock:
+            self._texts.append(str(text.text))
+            del self._texts[:-50]
+
+    def _on_connected(self, connected: Any) -> None:
+        with self._state_lock:
+            self._connected = bool(connected)
+            if connected and not self.raw_messages:
+                self._heartbeat = time.monotonic()
+        if not connected:
+            log.warning("MAVSDK: the vehicle is disconnected")
+
+    def _on_raw(self, message: Any) -> None:
+        if int(message.system_id) != self.target_system:
+            return
+        msg = _Raw(message)
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if int(message.component_id) != 1 or msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
+                return
+            with self._state_lock:
+                self._heartbeat = time.monotonic()
+                if self.mav_type is None:
+                    self.mav_type = int(msg.type)
+                if msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                    self._raw_custom_mode = int(msg.custom_mode)
+                    self._custom_mode = self._raw_custom_mode
+            return
+        if kind == "GLOBAL_POSITION_INT":
+            now = time.monotonic()
+            with self._position_cond:
+                self._raw_clock = True
+                self._boot_ms = int(msg.time_boot_ms)
+                self._clock.append((now, self._boot_ms))
+                while len(self._clock) > 2 and now - self._clock[0][0] > 5.0:
+                    self._clock.pop(0)
+                self._position_cond.notify_all()
+            return
+        decoder = self.decoder
+        if decoder is not None:
+            with self._state_lock:
+                decoder.handle(msg)
+
+    # -- the vehicle clock ------------------------------------------------------------
+
+    @property
+    def speedup(self) -> float:
+        """Vehicle seconds per wall second: the constructor's, else from the last ~5 s of
+        GLOBAL_POSITION_INT times (raw messages), else 1.0."""
+        if self._fixed_speedup is not None:
+            return self._fixed_speedup
+        with self._state_lock:
+            pts = list(self._clock)
+        if len(pts) < 2 or pts[-1][0] - pts[0][0] < 0.2:
+            return 1.0
+        rate = (pts[-1][1] - pts[0][1]) / 1000.0 / (pts[-1][0] - pts[0][0])
+        return float(min(max(rate, 0.01), 1000.0))
+
+    @property
+    def has_vehicle_clock(self) -> bool:
+        """``time_boot_ms`` is the vehicle's (False: synthesized from wall time x speedup)."""
+        return self._raw_clock
+
+    def vehicle_seconds_since(self, wall: float) -> float:
+        """Vehicle seconds elapsed since ``wall`` (a time.monotonic() value)."""
+        return (time.monotonic() - wall) * self.speedup
+
+    # -- telemetry --------------------------------------------------------------------
+
+    def telemetry(self) -> Telemetry:
+        dec = self.decoder
+        with self._state_lock:
+            return Telemetry(
+                received_wall=self._received,
+                time_boot_ms=self._boot_ms,
+                pos_enu=None if self._pos is None else self._pos.copy(),
+                vel_enu=None if self._vel is None else self._vel.copy(),
+                relative_alt=self._rel_alt,
+                home_set=self._home,
+                home_amsl=self._home_amsl,
+                armed=self._armed,
+                custom_mode=self._custom_mode,
+                mode=self._mode,
+                landed_state=self._landed,
+                battery_remaining=self._battery,
+                heartbeat_wall=self._heartbeat,
+                gas=None if dec is None or dec.gas is None else np.array(dec.gas),
+                gas_time_usec=None if dec is None else dec.gas_time_usec,
+                nearest_offset=None
+                if dec is None or dec.nearest_offset is None
+                else np.array(dec.nearest_offset),
+                nearest_clearance=None if dec is None else dec.nearest_clearance,
+                neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
+                statustext=tuple(self._texts[-20:]),
+            )
+
+    def wait_position(self, after_ms: int, timeout: float) -> bool:
+        """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or
+        ``timeout`` wall seconds passed (False)."""
+        with self._position_cond:
+            return self._position_cond.wait_for(lambda: self._boot_ms >= after_ms, timeout)
+
+    def wait_until(
+        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
+    ) -> Telemetry:
+        """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
+        start = time.monotonic()
+        while True:
+            tel = self.telemetry()
+            if predicate(tel):
+                return tel
+            if self.vehicle_seconds_since(start) > vehicle_s and time.monotonic() - start > 1.0:
+                raise LinkError(f"{what}: not within {vehicle_s:g} vehicle seconds")
+            time.sleep(0.01)
+
+    # -- commands ---------------------------------------------------------------------
+
+    def command(
+        self, cmd: int, *params: float, timeout: float = 1.0, retries: int = 3, check: bool = True
+    ) -> int:
+        """COMMAND_LONG through MavlinkDirect (MAVSDK retries and waits for the final ACK);
+        returns MAV_RESULT. ``check``: raise ``LinkError`` unless ACCEPTED.
+
+        Without raw messages only MAV_CMD_GET_HOME_POSITION is taken, as a no-op (MAVSDK
+        requests HOME_POSITION itself until it has one)."""
+        self._require()
+        if self._direct is None:
+            if cmd == MAV.MAV_CMD_GET_HOME_POSITION:
+                return int(MAV.MAV_RESULT_ACCEPTED)
+            raise LinkError(f"command {cmd}: needs MAVSDK's MavlinkDirect (raw_messages)")
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        fields: dict[str, Any] = {
+            "target_system": self.target_system,
+            "target_component": 1,
+            "command": int(cmd),
+            "confirmation": 0,
+        }
+        fields.update({f"param{i + 1}": None if math.isnan(v) else v for i, v in enumerate(p)})
+        message = MavlinkMessage(
+            message_name="COMMAND_LONG",
+            system_id=0,
+            component_id=0,
+            target_system_id=self.target_system,
+            target_component_id=1,
+            fields_json=json.dumps(fields),
+        )
+        # MAVSDK does its own retries (0.5 s each); the wall limit covers them all.
+        limit = max(timeout, 0.5) * (retries + 1) + 1.0
+        ack = self._call(f"command {cmd}", self._direct.send_command(message), limit)
+        try:
+            result = int(json.loads(ack.fields_json)["result"])
+        except (ValueError, KeyError, TypeError) as err:
+            raise LinkError(f"command {cmd}: no COMMAND_ACK from the autopilot") from err
+        if check and result != MAV.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"command {cmd}: refused with MAV_RESULT {result}")
+        return result
+
+    def request_home(self) -> None:
+        """GET_HOME_POSITION through MavlinkDirect, not waiting for its ACK (the
+        HOME_POSITION is the answer); never blocks or raises. Without raw messages a no-op:
+        MAVSDK asks for home by itself until it has one."""
+        direct, target = self._direct, self.target_system
+        if direct is None or target is None or self._closed:
+            return
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        fields: dict[str, float] = {"target_system": target, "target_component": 1}
+        fields |= {"command": int(MAV.MAV_CMD_GET_HOME_POSITION), "confirmation": 0}
+        fields |= {f"param{i}": 0.0 for i in range(1, 8)}
+        message = MavlinkMessage(
+            message_name="COMMAND_LONG",
+            target_system_id=target,
+            target_component_id=1,
+            fields_json=json.dumps(fields),
+        )
+
+        async def send() -> None:
+            try:
+                await direct.send_message(message)
+            except Exception as err:  # never into the caller
+                self.send_errors += 1
+                log.debug("request_home: %s", err)
+
+        try:
+            asyncio.run_coroutine_threadsafe(send(), self._loop)
+        except RuntimeError:  # the loop is closed
+            self.send_errors += 1
+
+    def set_mode(self, name: str) -> None:
+        """The mode by name (``GUIDED``/``OFFBOARD``, ``LOITER``/``AUTO.LOITER``,
+        ``RTL``/``AUTO.RTL``, ``LAND``/``AUTO.LAND``) through MAVSDK's plugins."""
+        self._require()
+        hold = {"LOITER", "AUTO.LOITER"}
+        rtl = {"RTL", "AUTO.RTL"}
+        land = {"LAND", "AUTO.LAND"}
+        if name == self.control_mode:
+            if self.flavour == "ardupilot" and not self._streaming and self._direct is not None:
+                # On the ground before any setpoint: a plain mode change, so that no
+                # setpoint stream (MAVSDK's 20 Hz re-sending) runs through the takeoff.
+                flag = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                self.command(MAV.MAV_CMD_DO_SET_MODE, flag, ARDUPILOT_MODES["GUIDED"])
+                return
+            self._call("offboard.start", self._start_offboard())
+        elif name in hold:
+            self._call("action.hold", self._action.hold())
+        elif name in rtl:
+            self._call("action.return_to_launch", self._action.return_to_launch())
+        elif name in land:
+            self._call("action.land", self._action.land())
+        else:
+            raise LinkError(f"set_mode {name}: not a mode MavsdkLink can set")
+
+    async def _start_offboard(self) -> None:
+        from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
+
+        if not self._streaming:  # MAVSDK refuses start() before a first setpoint
+            await self._offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            self._streaming = True
+        await self._offboard.start()
+
+    def arm(self) -> None:
+        self._require()
+        self._call("action.arm", self._action.arm())
+
+    def takeoff(self, altitude_above_home: float, home_amsl: float | None) -> None:
+        """``action.set_takeoff_altitude`` (metres above home), then ``action.takeoff``."""
+        self._require()
+        del home_amsl  # MAVSDK takes the altitude above home for both autopilots
+        self._call(
+            "action.set_takeoff_altitude",
+            self._action.set_takeoff_altitude(float(altitude_above_home)),
+        )
+        self._call("action.takeoff", self._action.takeoff())
+
+    def land(self) -> None:
+        self.set_mode("LAND")
+
+    def return_to_launch(self) -> None:
+        self.set_mode("RTL")
+
+    @property
+    def control_mode(self) -> str:
+        """The mode in which the autopilot flies the companion's setpoints."""
+        return "OFFBOARD" if self.flavour == "px4" else "GUIDED"
+
+    def in_control_mode(self, tel: Telemetry) -> bool:
+        return tel.mode == self.control_mode
+
+    def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
+        """The newest velocity setpoint (ENU m/s), for the sender task; never blocks or
+        raises (a closed or broken link counts it in ``send_errors``)."""
+        v = np.asarray(vel_enu, dtype=np.float64).reshape(3).copy()
+        event = self._setpoint_event
+        with self._state_lock:
+            self._setpoint = v
+            self._setpoint_wall = time.monotonic()
+            self._setpoint_boot_ms = self._boot_ms
+        if event is None or self._closed:
+            self.send_errors += 1
+            return
+        try:
+            self._loop.call_soon_threadsafe(event.set)
+        except RuntimeError:  # the loop is closed
+            self.send_errors += 1
+
+    async def _send_setpoints(self) -> None:
+        """Hand each newest setpoint to MAVSDK; the setpoint-loss watchdog."""
+        from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
+
+        event = self._setpoint_event
+        assert event is not None
+        while True:
+            try:
+                await asyncio.wait_for(event.wait(), timeout=0.05)
+            except asyncio.TimeoutError:
+                await self._watchdog()
+                continue
+            event.clear()
+            with self._state_lock:
+                v = self._setpoint
+            if v is None:
+                continue
+            if not np.isfinite(v).all():
+                v = np.zeros(3)
+            ve, vn, vu = (float(x) for x in v)
+            try:
+                await self._offboard.set_velocity_ned(VelocityNedYaw(vn, ve, -vu, 0.0))
+                self._streaming = True
+            except Exception as err:  # never into the caller's loop
+                self.send_errors += 1
+                if self.send_errors <= 3:
+                    log.warning("set_velocity_ned failed: %s", err)
+
+    async def _watchdog(self) -> None:
+        """The caller went quiet: stop MAVSDK's re-sending while the vehicle still flies it."""
+        if self.setpoint_timeout_s is None or not self._streaming:
+            return
+        with self._state_lock:
+            last, last_ms, now_ms = self._setpoint_wall, self._setpoint_boot_ms, self._boot_ms
+            in_control = self._mode == self.control_mode
+        if not last:
+            return
+        # On the vehicle's own clock when there is one, as its failsafe would judge it.
+        raw = self._raw_clock
+        quiet = (now_ms - last_ms) / 1000.0 if raw else self.vehicle_seconds_since(last)
+        if quiet <= self.setpoint_timeout_s:
+            return
+        self._streaming = False
+        if not in_control:
+            # Someone else has the vehicle: no mode change, but MAVSDK would go on re-sending
+            # the last setpoint (flown again if anyone picks the control mode): a new offboard
+            # plugin ends the old one's re-sending.
+            self._renew_offboard()
+            return
+        self.watchdog_stops += 1
+        log.warning("no setpoint for %.1f vehicle s: offboard.stop()", quiet)
+        try:
+            await self._offboard.stop()
+        except Exception as err:
+            log.warning("offboard.stop failed: %s", err)
+
+    def _renew_offboard(self) -> None:
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+
+        old, self._offboard = self._offboard, OffboardAsync(self._system)
+        old.destroy()
+        self.offboard_renewals += 1
