@@ -300,3 +300,67 @@ def test_no_autopilot_is_a_link_error() -> None:
         assert isinstance(link.telemetry(), Telemetry)
     finally:
         link.close()
+
+
+@pytest.mark.slow
+def test_without_raw_messages_it_flies_on_virtual_gas_and_the_given_speedup() -> None:
+    # MAVSDK's plugins only (no MavlinkDirect): no gas on the link and no vehicle clock, so
+    # the agent's virtual gas sensor and the speedup the caller states.
+    from companion.virtual_gas import VirtualGas
+
+    fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
+    sim = Sim("px4")
+    sim.mission = load_mission("quick", fixed)
+    sim.server = MavlinkServer(
+        sim.mission, n_vehicles=1, flavour="px4", speedup=SPEEDUP, ports=sim.ports, payload_rate=0
+    )
+    link = MavsdkLink(
+        f"udpin://127.0.0.1:{sim.ports.udp_client(0)}",
+        sim.mission,
+        speedup=SPEEDUP,
+        raw_messages=False,
+    )
+    sim.server.start()
+    virtual = VirtualGas(sim.mission, np.random.default_rng(0))
+    agent = Agent(
+        link,  # type: ignore[arg-type]
+        sim.mission,
+        options(sim, 60.0, "land"),
+        virtual_gas=virtual,
+    )
+    try:
+        summary = agent.run()
+        tel = link.telemetry()
+    finally:
+        link.close()
+        sim.stop()
+
+    assert not link.has_vehicle_clock and link.speedup == SPEEDUP
+    assert tel.gas is None and link.decoder is None
+    assert summary["reached_source"], summary
+    arrived = np.array(summary["arrived_position_enu"])
+    assert np.linalg.norm(arrived - [12.0, -8.0, 12.0]) <= sim.mission.episode.success_threshold
+    assert summary["landed"] and summary["max_fence_excursion_m"] == 0.0
+
+
+@pytest.mark.parametrize("sim_of", FLAVOURS_FAST_PX4, indirect=True)
+def test_link_loss_stops_the_commanding(sim_of: Sim) -> None:
+    sim = sim_of
+    link = sim.link()
+    agent = make_agent(link, sim, options(sim, 60.0, "hold"), None)
+    out: dict[str, Any] = {}
+    thread = threading.Thread(target=lambda: out.update(agent.run()))
+    thread.start()
+    try:
+        wait_for("in control", lambda: any(e["event"] == "in_control" for e in agent.events))
+        sim.stop()
+        lost = time.monotonic()
+        thread.join(10.0)
+        assert not thread.is_alive()
+    finally:
+        link.close()
+    closed = time.monotonic()
+
+    assert out["end_reason"] == "link_lost"
+    assert agent._shared.sent_wall[-1] - lost < 3.0 / SPEEDUP + 1.0
+    assert closed - lost < 10.0  # close() does not hang on a vehicle that is gone
