@@ -18,8 +18,8 @@ What MAVSDK's plugins give and what they do not (checked against MAVSDK-Python 4
   RETURN_TO_LAUNCH; for PX4 HOLD -> ``AUTO.LOITER`` and so on. ``custom_mode`` is the
   HEARTBEAT's own when raw messages are on (below), else the number of the mapped name.
 - The vehicle clock and the payload: no plugin exposes ``time_boot_ms`` (telemetry's
-  ``unix_epoch_time`` is SYSTEM_TIME's wall clock, which a SITL at a speedup does not run
-  at its own rate) and none decodes ``DEBUG_FLOAT_ARRAY`` (the gas readings). The 4.x
+  ``unix_epoch_time`` is SYSTEM_TIME's UTC time, not the boot clock that the agent paces
+  on and the gas timestamps use) and none decodes ``DEBUG_FLOAT_ARRAY`` (the gas). The 4.x
   binding has the **MavlinkDirect** plugin, which hands over any received message as JSON
   (NaN arrives as ``null``). With ``raw_messages=True`` (the default) the link subscribes
   to HEARTBEAT, GLOBAL_POSITION_INT and the payload messages (docs/payload.md): the clock
@@ -46,7 +46,9 @@ companion that stops sending would not trigger the autopilot's own setpoint-loss
 has come from the caller for ``setpoint_timeout_s`` vehicle seconds and the vehicle is
 still in the control mode, it calls ``offboard.stop()`` (PX4 AUTO.LOITER, ArduCopter BRAKE),
 which ends MAVSDK's re-sending. If the vehicle has left the control mode (an operator took
-over), it is left alone.
+over), its mode is left alone, but the re-sending is ended all the same (MAVSDK would keep
+it up, and the stale setpoint would be flown again if anyone picked the control mode): the
+link replaces its offboard plugin, whose teardown stops it. Both are tested.
 
 Modes: the control mode (OFFBOARD / GUIDED) is ``offboard.start()`` after a first setpoint
 (ArduPilot on the ground, before any setpoint: DO_SET_MODE through MavlinkDirect, so that
@@ -57,7 +59,10 @@ GUIDED itself). ``request_streams``: ArduPilot's MAV1_* stream rates through the
 plugin (its defaults are 0; MAVSDK does not ask); PX4's telemetry rates through
 ``telemetry.set_rate_*``.
 
-MAVSDK has no MAVLink signing: there is no ``signing_key``.
+Identity: MAVSDK is configured as a ground station (its system 245, component 190), as in
+tests/sim_vehicle/test_mavlink_mavsdk.py; unlike ``MavlinkLink`` the companion does not
+take its vehicle's system id. MAVSDK has no MAVLink signing: there is no ``signing_key``.
+MAVSDK's own log lines go to the Python logger ``companion.link_mavsdk.mavsdk``.
 """
 
 from __future__ import annotations
@@ -259,8 +264,11 @@ class MavsdkLink:
         self.send_errors = 0
         self.bad_frames = 0
         self.watchdog_stops = 0
+        """How often the caller went quiet in the control mode and the link called
+        offboard.stop() (the vehicle then holds)."""
         self.offboard_renewals = 0
-        """How often the link stopped MAVSDK's setpoint re-sending for the caller."""
+        """How often the caller went quiet outside the control mode and the link replaced
+        the offboard plugin to end MAVSDK's re-sending without a mode change."""
 
         self._state_lock = threading.Lock()
         self._position_cond = threading.Condition(self._state_lock)
