@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from companion.actions import N_ACTIONS, STAY, best_direction, velocity_setpoints
-from companion.link import MAV, LinkError, MavlinkLink, Telemetry
+from companion.link import MAV, LinkError, Telemetry, VehicleLink
 from companion.onboard import OnboardLearner
 from companion.perception import (
     PerceptionConfig,
@@ -139,7 +139,7 @@ class Agent:
 
     def __init__(
         self,
-        link: MavlinkLink,
+        link: VehicleLink,
         mission: Mission,
         options: FlyOptions,
         *,

@@ -100,6 +100,12 @@ def _parser() -> argparse.ArgumentParser:
         help="pymavlink URL: udpin:0.0.0.0:14540, tcp:HOST:5760, /dev/ttyACM0",
     )
     f.add_argument("--baud", type=int, default=57600, help="serial links only")
+    f.add_argument(
+        "--link",
+        choices=("pymavlink", "mavsdk"),
+        default="pymavlink",
+        help="MAVLink backend; mavsdk takes MAVSDK URLs (udpin://HOST:PORT, tcpout://HOST:PORT)",
+    )
     f.add_argument("--mission", default=DEFAULT_MISSION)
     src_f = f.add_mutually_exclusive_group()
     src_f.add_argument("--model", type=Path, help="checkpoint to fly (and learn from)")
@@ -288,7 +294,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 def _cmd_fly(args: argparse.Namespace) -> int:
     from companion.agent import Agent, FlyOptions
-    from companion.link import MavlinkLink
+    from companion.link import MavlinkLink, VehicleLink
 
     if not args.setpoint_rate >= 5.0:
         raise ValueError(f"--setpoint-rate must be at least 5 Hz, got {args.setpoint_rate}")
@@ -321,7 +327,15 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         arm=not args.no_arm,
         ready_timeout_s=args.ready_timeout,
     )
-    link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
+    link: VehicleLink
+    if args.link == "mavsdk":
+        if args.signing_key is not None:
+            raise ValueError("--link mavsdk cannot sign: MAVSDK has no MAVLink signing")
+        from companion.link_mavsdk import MavsdkLink
+
+        link = MavsdkLink(args.connect, mission)
+    else:
+        link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
     learner = None
     background = None
     try:

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from pymavlink import mavutil
@@ -78,7 +78,7 @@ _ARDUPILOT_DATA_STREAMS = (
 
 log = logging.getLogger("companion.link")
 
-__all__ = ["Flavour", "LinkError", "MavlinkLink", "Telemetry", "mode_name"]
+__all__ = ["Flavour", "LinkError", "MavlinkLink", "Telemetry", "VehicleLink", "mode_name"]
 
 
 class LinkError(RuntimeError):
@@ -134,6 +134,35 @@ class Telemetry:
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(m, 3) ENU positions of the other swarm members heard."""
     statustext: tuple[str, ...] = ()
+
+
+class VehicleLink(Protocol):
+    """What the live agent needs from a link: ``MavlinkLink`` (pymavlink) and
+    ``companion.link_mavsdk.MavsdkLink`` (MAVSDK) both provide it."""
+
+    flavour: Flavour | None
+    mav_type: int | None
+    target_system: int | None
+
+    @property
+    def speedup(self) -> float: ...
+    def wait_autopilot(self, timeout: float) -> Flavour: ...
+    def request_streams(self) -> None: ...
+    def request_home(self) -> None: ...
+    def telemetry(self) -> Telemetry: ...
+    def wait_position(self, after_ms: int, timeout: float) -> bool: ...
+    def wait_until(
+        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
+    ) -> Telemetry: ...
+    def vehicle_seconds_since(self, wall: float) -> float: ...
+    def set_mode(self, name: str) -> None: ...
+    def arm(self) -> None: ...
+    def takeoff(self, altitude_above_home: float, home_amsl: float | None) -> None: ...
+    def land(self) -> None: ...
+    def return_to_launch(self) -> None: ...
+    def in_control_mode(self, tel: Telemetry) -> bool: ...
+    def send_velocity_enu(self, vel_enu: np.ndarray) -> None: ...
+    def close(self) -> None: ...
 
 
 class MavlinkLink:

@@ -129,8 +129,8 @@ class Fixed:
 
 
 def make_agent(link: MavsdkLink, sim: Sim, opt: FlyOptions, policy: Any) -> Agent:
-    # Agent is annotated with MavlinkLink; it uses only the interface both links share.
-    return Agent(link, sim.mission, opt, policy=policy)  # type: ignore[arg-type]
+    # Agent takes any VehicleLink; MavsdkLink is one.
+    return Agent(link, sim.mission, opt, policy=policy)
 
 
 def options(sim: Sim, seconds: float, end: str) -> FlyOptions:
@@ -323,7 +323,7 @@ def test_without_raw_messages_it_flies_on_virtual_gas_and_the_given_speedup() ->
     sim.server.start()
     virtual = VirtualGas(sim.mission, np.random.default_rng(0))
     agent = Agent(
-        link,  # type: ignore[arg-type]
+        link,
         sim.mission,
         options(sim, 60.0, "land"),
         virtual_gas=virtual,
@@ -364,3 +364,34 @@ def test_link_loss_stops_the_commanding(sim_of: Sim) -> None:
     assert out["end_reason"] == "link_lost"
     assert agent._shared.sent_wall[-1] - lost < 3.0 / SPEEDUP + 1.0
     assert closed - lost < 10.0  # close() does not hang on a vehicle that is gone
+
+
+def test_the_command_line_flies_through_mavsdk(tmp_path: Any) -> None:
+    from companion.cli import main
+
+    sim = Sim("px4")
+    sim.server.start()
+    summary = tmp_path / "summary.json"
+    try:
+        code = main(
+            ["fly", "--link", "mavsdk", "--connect", f"udpin://127.0.0.1:{sim.ports.udp_client(0)}",
+             "--mission", "quick", "--policy", "gradient", "--set", "safety.separation_rule=true",
+             "--set", "safety.obstacle_rule=true", "--summary", str(summary)]
+        )  # fmt: skip
+    finally:
+        sim.stop()
+    result = json.loads(summary.read_text())
+    assert code == 0 and result["reached_source"] and result["landed"]
+
+
+def test_mavsdk_cannot_sign(tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
+    from companion.cli import main
+
+    key = tmp_path / "key"
+    key.write_bytes(bytes(32))
+    code = main(
+        ["fly", "--link", "mavsdk", "--connect", "udpin://127.0.0.1:1", "--policy", "gradient",
+         "--signing-key", str(key)]
+    )  # fmt: skip
+    assert code == 2
+    assert "MAVSDK has no MAVLink signing" in capsys.readouterr().err
