@@ -348,3 +348,14 @@ def test_message_signing_lets_only_the_right_key_fly(tmp_path: Path, key: str) -
         assert summary["exit_code"] == 1 and summary["end_reason"].startswith("link_error")
         assert summary["setpoint_rate_hz"] == 0.0
         assert refused > 0
+
+
+def test_low_battery_returns_to_launch(sim: Sim) -> None:
+    # The simulated battery drains 1/1200 per armed second, so it reads 99% within the
+    # first seconds of the search.
+    _, summary = run_agent(sim, None, seconds=120.0, battery_rtl_percent=99)
+
+    assert summary["end_reason"] == "low_battery"
+    assert summary["interventions"]["low_battery"] == 1
+    time.sleep(0.5)
+    assert sim.mode() in ("RTL", "AUTO.RTL")
