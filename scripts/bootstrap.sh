@@ -11,3 +11,7 @@ fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q --disable-pip-version-check "torch==2.13.0"
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev]"
+# MAVProxy for the interoperability test (tests/sim_vehicle/test_mavlink_mavproxy.py),
+# without its GUI dependencies (opencv, vtk, shapely: hundreds of MB this project never
+# opens); its console and the modules the test loads need only pymavlink and pyserial.
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "MAVProxy==1.8.75"
