@@ -15,8 +15,9 @@ Safety between the policy and the autopilot (every intervention logged with its 
 - speed limit ``safety.max_speed``; the separation and obstacle rules of ``safety``;
 - operator override: a mode change away from GUIDED/OFFBOARD by anyone else stops the
   commanding at once, for good;
-- link loss: no autopilot HEARTBEAT for ``link_timeout_s`` vehicle seconds stops
-  commanding (the autopilot's own failsafes stay in charge);
+- link loss: no autopilot HEARTBEAT for ``link_timeout_s`` vehicle seconds (and at least
+  ``link_timeout_wall_s`` of wall time) stops commanding; the autopilot's own failsafes
+  stay in charge;
 - stale position or gas, or a policy that raises or gives NaN: the vehicle holds;
 - low battery: return to launch.
 
@@ -94,6 +95,9 @@ class FlyOptions:
     """How long to hold at the source before the end action."""
     end: EndAction = "land"
     link_timeout_s: float = 3.0
+    link_timeout_wall_s: float = 1.0
+    """...and at least this many wall seconds: a busy host that stalls the simulator (and
+    so its heartbeats) for a moment at speedup 10 is not a lost link."""
     stale_s: float = 1.5
     """Position or gas older than this: hold."""
     battery_rtl_percent: int = 20
@@ -492,7 +496,11 @@ class Agent:
                 velocity = self._shared.velocity.copy()
             tel = link.telemetry()
             self._track_fence(tel)
-            if link.vehicle_seconds_since(tel.heartbeat_wall) > opt.link_timeout_s:
+            silent_wall = time.monotonic() - tel.heartbeat_wall
+            if (
+                link.vehicle_seconds_since(tel.heartbeat_wall) > opt.link_timeout_s
+                and silent_wall > opt.link_timeout_wall_s
+            ):
                 self._intervene("link_lost", "no autopilot HEARTBEAT")
                 self._stop_commanding("link_lost")
                 return
