@@ -507,8 +507,14 @@ class Agent:
             with self._shared.lock:
                 watching = self._shared.in_control
             if watching and not link.in_control_mode(tel):
-                self._intervene("operator_override", f"mode changed to {tel.mode}")
-                self._stop_commanding("operator_override")
+                # Same response either way: stop, never take control back. The label tells
+                # a pilot's switch from the autopilot's own failsafe (e.g. PX4's offboard
+                # loss after a setpoint gap), as its STATUSTEXT says.
+                texts = " ".join(tel.statustext[-5:]).lower()
+                failsafe = "failsafe" in texts or ("offboard" in texts and "lost" in texts)
+                reason = "autopilot_failsafe" if failsafe else "operator_override"
+                self._intervene(reason, f"mode changed to {tel.mode}")
+                self._stop_commanding(reason)
                 return
             if tel.pos_enu is None or link.vehicle_seconds_since(tel.received_wall) > opt.stale_s:
                 velocity = np.zeros(3)
@@ -563,7 +569,31 @@ class Agent:
             elif v[axis] < 0:
                 room = max(0.0, pos[axis] - low[axis])
                 v[axis] = max(v[axis], -_stoppable(room, accel, latency))
+        if self.mission.area.polygon is not None:
+            v[:2] = self._polygon_limit(v[:2], pos[:2], accel, latency)
         return v
+
+    def _polygon_limit(
+        self, v: np.ndarray, pos: np.ndarray, accel: float, latency: float
+    ) -> np.ndarray:
+        """The horizontal velocity inside a polygon area (the box above is its bounding box)."""
+        area, margin = self.mission.area, self.mission.safety.geofence_margin
+        edges = _edges(area.polygon)  # type: ignore[arg-type]
+        dist, normal = _nearest_edge(edges, pos)
+        inside = area.contains(float(pos[0]), float(pos[1]))
+        inward = normal if inside else -normal
+        if not inside or dist < margin:
+            # Outside, or in the margin band: only motion away from the nearest edge, and
+            # from outside a push back in.
+            out = v - min(0.0, float(v @ inward)) * inward
+            if not inside:
+                out = out + inward * min(1.0, dist + 0.2)
+            return out
+        speed = float(np.linalg.norm(v))
+        if speed == 0.0:
+            return v
+        room = max(0.0, _ray_to_edges(edges, pos, v / speed) - margin)
+        return v * min(1.0, _stoppable(room, accel, latency) / speed)
 
     def _track_fence(self, tel: Telemetry) -> None:
         if tel.pos_enu is None:
@@ -571,6 +601,9 @@ class Agent:
         (e0, e1), (n0, n1) = self.mission.area.bounds
         e, n = float(tel.pos_enu[0]), float(tel.pos_enu[1])
         out = max(e0 - e, e - e1, n0 - n, n - n1, 0.0)
+        area = self.mission.area
+        if area.polygon is not None and not area.contains(e, n):
+            out = max(out, _nearest_edge(_edges(area.polygon), np.array([e, n]))[0])
         if tel.relative_alt is not None and tel.landed_state == 2:
             out = max(out, tel.relative_alt - self.mission.area.altitude.max)
         self.max_excursion = max(self.max_excursion, out)
@@ -607,6 +640,40 @@ class Agent:
         if self._log is not None:
             self._log.write(json.dumps(record, default=_jsonable) + "\n")
             self._log.flush()
+
+
+def _edges(polygon: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """(m, 2, 2) segments of a closed polygon."""
+    pts = np.asarray(polygon, dtype=np.float64)
+    return np.stack([pts, np.roll(pts, -1, axis=0)], axis=1)
+
+
+def _nearest_edge(edges: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
+    """Distance from p (2,) to the nearest segment, and the unit vector from it to p."""
+    a, b = edges[:, 0], edges[:, 1]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+    closest = a + t[:, None] * ab
+    d = np.linalg.norm(p - closest, axis=1)
+    i = int(np.argmin(d))
+    away = p - closest[i]
+    if d[i] > 1e-9:
+        return float(d[i]), away / d[i]
+    n = np.array([-ab[i, 1], ab[i, 0]])
+    return 0.0, n / np.linalg.norm(n)
+
+
+def _ray_to_edges(edges: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
+    """Distance along the unit direction u (2,) from p to the first segment it meets."""
+    a, b = edges[:, 0], edges[:, 1]
+    e = b - a
+    denom = u[0] * e[:, 1] - u[1] * e[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = a - p
+        s = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / denom  # along the ray
+        t = (w[:, 0] * u[1] - w[:, 1] * u[0]) / denom  # along the edge
+    hit = (np.abs(denom) > 1e-12) & (s >= 0) & (t >= 0) & (t <= 1)
+    return float(s[hit].min()) if hit.any() else math.inf
 
 
 def _stoppable(room: float, accel: float, latency: float) -> float:

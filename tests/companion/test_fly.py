@@ -144,8 +144,10 @@ def leave_flights(flavour: str, directions: list[np.ndarray], seed: int) -> list
     crossings = []
     for i, direction in enumerate(directions):
         action = int(np.argmax(DIRECTIONS @ direction))
-        # At speedup 10 (a 3 s GUID_TIMEOUT is 0.3 s of wall time): the clock is the vehicle's.
-        sim = Sim(flavour, seed=seed + i, speedup=10.0)
+        # ArduPilot at speedup 10 (its 3 s GUID_TIMEOUT is 0.3 s of wall time): the clock is
+        # the vehicle's. PX4 at 5: at 10 its 1 s COM_OF_LOSS_T is 0.1 s of wall time, less
+        # than a busy 2-core host may stall a Python process.
+        sim = Sim(flavour, seed=seed + i, speedup=10.0 if flavour == "ardupilot" else 5.0)
         try:
             _, summary = run_agent(sim, Leaver(action), seconds=30.0)
         finally:
@@ -359,3 +361,28 @@ def test_low_battery_returns_to_launch(sim: Sim) -> None:
     assert summary["interventions"]["low_battery"] == 1
     time.sleep(0.5)
     assert sim.mode() in ("RTL", "AUTO.RTL")
+
+
+@pytest.mark.parametrize("heading", [(1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)])
+def test_a_polygon_area_is_fenced_by_its_edges_not_its_box(heading: tuple[float, ...]) -> None:
+    from companion.actions import DIRECTIONS
+
+    # A house shape: the roof's slanted edges cut the bounding box's top corners.
+    house = [[-28.0, -28.0], [28.0, -28.0], [28.0, 8.0], [0.0, 28.0], [-28.0, 8.0]]
+    no_arrival = {"episode.arrival_concentration": 1e9}  # fly on past the source
+    mission = load_mission(
+        "quick", {**RULES, **no_arrival, "area.box": None, "area.polygon": house}
+    )
+    sim = Sim("ardupilot", mission=mission, speedup=10.0)
+    action = int(np.argmax(DIRECTIONS @ np.array(heading)))
+    try:
+        _, summary = run_agent(sim, Leaver(action), seconds=40.0)
+        final = sim.position
+    finally:
+        sim.server.stop()
+
+    assert summary["interventions"].get("geofence", 0) >= 1, (summary, final)
+    assert summary["max_fence_excursion_m"] == 0.0
+    assert mission.area.contains(float(final[0]), float(final[1]))
+    # It was stopped by the roof, well inside the box corner it was heading for.
+    assert final[1] < 28.0 - 2.0 and abs(final[0]) < 28.0 - 2.0
