@@ -177,6 +177,7 @@ class Agent:
         self.max_excursion = 0.0
         self._t0_wall = time.monotonic()
         self._streamer: threading.Thread | None = None
+        self._resume = threading.Event()
         self._decision_lag_ms: list[float] = []
         self.landed = False
         self.arrived_position: list[float] | None = None
@@ -272,19 +273,34 @@ class Agent:
             lambda t: t.relative_alt is not None and t.relative_alt >= 0.9 * opt.takeoff_altitude,
             vehicle_s=60.0,
         )
+        self._enter_control_mode(switch=link.flavour == "px4")
+
+    def _enter_control_mode(self, switch: bool = True) -> None:
+        """Start the setpoint stream and switch to GUIDED / OFFBOARD (in that order: PX4
+        admits OFFBOARD only once setpoints stream)."""
+        link = self.link
+        if self._streamer is not None:
+            self._streamer.join(2.0)
         with self._shared.lock:
             self._shared.velocity = np.zeros(3)
             self._shared.commanding = True
+            self._shared.in_control = False
+            self._shared.stop_reason = None
         self._streamer = threading.Thread(target=self._stream, name="setpoints", daemon=True)
         self._streamer.start()
-        if link.flavour == "px4":
-            # PX4 admits OFFBOARD only once setpoints stream.
-            time.sleep(max(0.3, 0.5 / link.speedup))
-            link.set_mode("OFFBOARD")
+        if switch:
+            if link.flavour == "px4":
+                time.sleep(max(0.3, 0.5 / link.speedup))
+            link.set_mode(link.control_mode)
         link.wait_until("control mode", link.in_control_mode, vehicle_s=5.0)
         with self._shared.lock:
             self._shared.in_control = True
         self._event("in_control", mode=link.telemetry().mode)
+
+    def request_resume(self) -> None:
+        """Ask the companion to take control back after an operator override (from any
+        thread; ``companion fly`` maps SIGUSR1 to it). Without a request it never does."""
+        self._resume.set()
 
     def _arm(self) -> None:
         if self.opt.arm:
@@ -304,6 +320,9 @@ class Agent:
             # Wait for the vehicle clock to reach the next decision time.
             while True:
                 stop = self._stop_reason()
+                if stop == "operator_override" and self._await_resume(start_ms):
+                    next_ms = link.telemetry().time_boot_ms
+                    continue
                 if stop is not None:
                     return self._seconds(arrived_ms, start_ms), stop
                 if link.wait_position(next_ms, timeout=0.05):
@@ -360,6 +379,22 @@ class Agent:
                 )
                 self.learner.record(state, action, logp, value, float(r[0]), action == wanted)
             self._event("decision", t=elapsed_s, pos=_r(tel.pos_enu), action=int(action))
+
+    def _await_resume(self, start_ms: int) -> bool:
+        """After an override: wait (hands off) for ``request_resume`` until the time limit;
+        True once control is taken back."""
+        end_ms = start_ms + int(self.opt.time_limit_s * 1000)
+        while self.link.telemetry().time_boot_ms < end_ms:
+            if self._resume.wait(0.05):
+                self._resume.clear()
+                self._event("resume_requested")
+                try:
+                    self._enter_control_mode()
+                except LinkError as err:
+                    self._intervene("resume_failed", str(err))
+                    return False
+                return True
+        return False
 
     def _finish(self) -> None:
         """The end action: land (and wait for touchdown), return to launch, or hold."""

@@ -369,7 +369,18 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             virtual_gas=virtual,
             log_file=args.log,
         )
-        summary = agent.run()
+        # SIGUSR1: take control back after an operator override (never on its own).
+        import signal
+        import threading
+
+        main_thread = threading.current_thread() is threading.main_thread()
+        if main_thread:
+            previous = signal.signal(signal.SIGUSR1, lambda *_: agent.request_resume())
+        try:
+            summary = agent.run()
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGUSR1, previous)
     finally:
         if learner is not None:
             learner.close()

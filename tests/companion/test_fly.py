@@ -202,24 +202,37 @@ def start_agent(
     return agent, out, thread
 
 
+class GroundStation:
+    """A pilot's GCS on the vehicle's UDP server port, switching it to a hold mode."""
+
+    def __init__(self, sim: Sim) -> None:
+        self.conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{sim.ports.udp_server(0)}", source_system=255, source_component=190
+        )
+
+    def set_mode(self, flavour: str) -> str:
+        name, params = ("AUTO.LOITER", (4, 3)) if flavour == "px4" else ("LOITER", (5, 0))
+        flag = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        cmd = mavutil.mavlink.MAV_CMD_DO_SET_MODE
+        for _ in range(3):
+            self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+            self.conn.mav.command_long_send(1, 1, cmd, 0, flag, *params, 0, 0, 0, 0)
+            time.sleep(0.05)
+        return name
+
+    def close(self) -> None:
+        self.conn.close()
+
+
 def test_operator_override_stops_the_commanding_for_good(sim: Sim) -> None:
     from companion.actions import DIRECTIONS
 
     east = int(np.argmax(DIRECTIONS @ np.array([1.0, 0.0, 0.0])))
-    agent, summary, thread = start_agent(sim, Leaver(east), seconds=60.0)
+    agent, summary, thread = start_agent(sim, Leaver(east), seconds=15.0)
     wait_event(agent, "in_control")
     time.sleep(0.3)
-    gcs = mavutil.mavlink_connection(
-        f"udpout:127.0.0.1:{sim.ports.udp_server(0)}", source_system=255, source_component=190
-    )
-    hold = ("AUTO.LOITER", (4, 3)) if sim.flavour == "px4" else ("LOITER", (5, 0))
-    flag = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    for _ in range(3):
-        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
-        gcs.mav.command_long_send(
-            1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, flag, *hold[1], 0, 0, 0, 0
-        )
-        time.sleep(0.05)
+    gcs = GroundStation(sim)
+    hold = gcs.set_mode(sim.flavour)
     overridden = time.monotonic()
     thread.join(20)
 
@@ -228,8 +241,27 @@ def test_operator_override_stops_the_commanding_for_good(sim: Sim) -> None:
     last_setpoint = agent._shared.sent_wall[-1]
     assert last_setpoint - overridden < 0.5  # it stopped at once
     time.sleep(1.0)
-    assert sim.mode() == hold[0]  # and never took control back
+    assert sim.mode() == hold  # and never took control back
     gcs.close()
+
+
+def test_after_an_override_it_takes_control_back_only_when_asked(sim: Sim) -> None:
+    agent, summary, thread = start_agent(sim, None, seconds=25.0)
+    wait_event(agent, "in_control")
+    gcs = GroundStation(sim)
+    gcs.set_mode(sim.flavour)
+    wait_event(agent, "intervention")
+    time.sleep(1.0)
+    assert sim.mode() in ("LOITER", "AUTO.LOITER")  # hands off: no request yet
+
+    agent.request_resume()
+    thread.join(30)
+    gcs.close()
+
+    kinds = [e["event"] for e in agent.events]
+    assert kinds.count("in_control") == 2 and "resume_requested" in kinds
+    assert summary["interventions"]["operator_override"] == 1
+    assert summary["end_reason"] in ("time_limit", "arrived")
 
 
 def test_link_loss_stops_commanding(sim: Sim) -> None:
