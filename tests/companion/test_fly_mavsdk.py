@@ -241,7 +241,9 @@ def test_operator_override_stops_the_commanding_and_mavsdks_resending(sim_of: Si
     sim, flavour = sim_of, sim_of.flavour
     link = sim.link()
     east = int(np.argmax(DIRECTIONS @ np.array([1.0, 0.0, 0.0])))
-    agent = make_agent(link, sim, options(sim, 60.0, "hold"), Fixed(east))
+    # After an override the agent waits, hands off, for a resume request until its time
+    # limit; a short limit lets the run end soon after.
+    agent = make_agent(link, sim, options(sim, 15.0, "hold"), Fixed(east))
     out: dict[str, Any] = {}
     thread = threading.Thread(target=lambda: out.update(agent.run()))
     thread.start()
