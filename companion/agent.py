@@ -27,6 +27,7 @@ companion behaves the same against a SITL at ``--speedup 10`` as at 1.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -190,6 +191,11 @@ class Agent:
         end_reason = "unknown"
         try:
             self._ready()
+            # Everything allocated so far (torch, pymavlink, the mission) moves out of the
+            # collector's sight before any setpoint streams: a full collection of it took
+            # ~100 ms here, a stalled stream (measured in bench/companion_loop.py).
+            gc.collect()
+            gc.freeze()
             self._take_control()
             reached_at, end_reason = self._search()
         except LinkError as err:
