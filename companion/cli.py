@@ -26,7 +26,7 @@ from companion.plots import plot_final_positions, plot_scores
 from companion.policy import ActorCritic
 from companion.train import make_policy, train
 from companion.weights import CheckpointError, load_checkpoint
-from missions import Mission, MissionError, load_mission, parse_value
+from missions import Mission, MissionError, load_mission, parse_overrides
 
 DEFAULT_MISSION = "paper_gas_search"
 
@@ -171,18 +171,8 @@ def _add_set(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _overrides(pairs: Sequence[str]) -> dict[str, object]:
-    out: dict[str, object] = {}
-    for pair in pairs:
-        field, sep, value = pair.partition("=")
-        if not sep or not field:
-            raise ValueError(f"--set expects FIELD=VALUE, got {pair!r}")
-        out[field.strip()] = parse_value(value)
-    return out
-
-
 def _mission(args: argparse.Namespace, state: str | None = None) -> Mission:
-    overrides: dict[str, object] = _overrides(getattr(args, "set", []))
+    overrides: dict[str, object] = parse_overrides(getattr(args, "set", []))
     if state is not None:
         overrides["learning.state"] = state
     if getattr(args, "separation", False):
@@ -485,7 +475,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         address=args.address,
         mission=args.mission,
         safety=not args.no_safety,
-        overrides=_overrides(args.set),
+        overrides=parse_overrides(args.set),
         eval_episodes=args.eval_episodes,
         threshold=args.threshold,
         progress=not args.no_progress,

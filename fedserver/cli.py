@@ -26,7 +26,7 @@ import yaml
 from fedserver.codec import MalformedWeights, decode
 from fedserver.store import Store
 from fedserver.weights import NamedArrays
-from missions import MissionError, load_mission, parse_value
+from missions import MissionError, load_mission, parse_overrides
 
 __all__ = ["load_tokens", "main"]
 
@@ -112,16 +112,6 @@ def _cmd_tokens(args: argparse.Namespace) -> int:
     return 0
 
 
-def _overrides(pairs: Sequence[str]) -> dict[str, object]:
-    out: dict[str, object] = {}
-    for pair in pairs:
-        field, sep, value = pair.partition("=")
-        if not sep or not field:
-            raise ValueError(f"--set expects FIELD=VALUE, got {pair!r}")
-        out[field.strip()] = parse_value(value)
-    return out
-
-
 def _read_model(path: Path) -> tuple[NamedArrays, dict[str, str]]:
     data = path.read_bytes()
     try:
@@ -142,7 +132,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    mission = load_mission(args.mission, _overrides(args.set))
+    mission = load_mission(args.mission, parse_overrides(args.set))
     tokens = load_tokens(args.tokens) if args.tokens else None
     if tokens is not None:
         clients = list(tokens)

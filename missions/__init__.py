@@ -8,6 +8,7 @@ from missions.loader import (
     bundled_missions,
     load_mission,
     mission_from_dict,
+    parse_overrides,
     parse_value,
 )
 from missions.schema import Mission
@@ -18,5 +19,6 @@ __all__ = [
     "bundled_missions",
     "load_mission",
     "mission_from_dict",
+    "parse_overrides",
     "parse_value",
 ]

@@ -11,6 +11,7 @@ import copy
 import difflib
 import re
 import types
+from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
@@ -113,6 +114,20 @@ def mission_from_dict(data: dict[str, Any], source: str = "<mission>") -> Missio
 def parse_value(text: str) -> Any:
     """One YAML value as a mission file would read it (``3e-4`` is a number)."""
     return yaml.load(text, Loader=_MissionYamlLoader)
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """``FIELD=VALUE`` strings (the command lines' ``--set``) as ``load_mission`` overrides.
+
+    Raises ``ValueError`` naming a pair without ``=`` or without a field.
+    """
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        field, sep, value = pair.partition("=")
+        if not sep or not field.strip():
+            raise ValueError(f"--set expects FIELD=VALUE, got {pair!r}")
+        out[field.strip()] = parse_value(value)
+    return out
 
 
 class _MissionYamlLoader(yaml.SafeLoader):

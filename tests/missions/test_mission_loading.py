@@ -31,6 +31,7 @@ def test_public_names_are_what_all_says() -> None:
         "bundled_missions",
         "load_mission",
         "mission_from_dict",
+        "parse_overrides",
         "parse_value",
     }
 
@@ -216,3 +217,14 @@ def test_mission_from_dict_names_its_source() -> None:
 
     assert caught.value.source == "cli"
     assert str(caught.value).startswith("cli: swarm.n_uavs: ")
+
+
+def test_parse_overrides_reads_yaml_values_and_names_a_bad_pair() -> None:
+    from missions import parse_overrides
+
+    assert parse_overrides(["sensors.noise_variance=0.3", "safety.separation_rule=true"]) == {
+        "sensors.noise_variance": 0.3,
+        "safety.separation_rule": True,
+    }
+    with pytest.raises(ValueError, match="FIELD=VALUE, got 'novalue'"):
+        parse_overrides(["novalue"])
