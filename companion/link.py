@@ -78,7 +78,16 @@ _ARDUPILOT_DATA_STREAMS = (
 
 log = logging.getLogger("companion.link")
 
-__all__ = ["Flavour", "LinkError", "MavlinkLink", "Telemetry", "VehicleLink", "mode_name"]
+__all__ = [
+    "Flavour",
+    "LinkError",
+    "MavlinkLink",
+    "Telemetry",
+    "VehicleLink",
+    "clock_rate",
+    "mode_name",
+    "wait_for_telemetry",
+]
 
 
 class LinkError(RuntimeError):
@@ -134,6 +143,30 @@ class Telemetry:
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(m, 3) ENU positions of the other swarm members heard."""
     statustext: tuple[str, ...] = ()
+
+
+def clock_rate(points: list[tuple[float, int]]) -> float:
+    """Vehicle seconds per wall second from (time.monotonic(), time_boot_ms) samples, 1.0
+    until they span 0.2 s; clamped to [0.01, 1000]."""
+    if len(points) < 2 or points[-1][0] - points[0][0] < 0.2:
+        return 1.0
+    rate = (points[-1][1] - points[0][1]) / 1000.0 / (points[-1][0] - points[0][0])
+    return float(min(max(rate, 0.01), 1000.0))
+
+
+def wait_for_telemetry(
+    link: VehicleLink, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
+) -> Telemetry:
+    """Poll ``link``'s telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``
+    vehicle seconds (and at least one wall second)."""
+    start = time.monotonic()
+    while True:
+        tel = link.telemetry()
+        if predicate(tel):
+            return tel
+        if link.vehicle_seconds_since(start) > vehicle_s and time.monotonic() - start > 1.0:
+            raise LinkError(f"{what}: not within {vehicle_s:g} vehicle seconds")
+        time.sleep(0.01)
 
 
 class VehicleLink(Protocol):
@@ -275,10 +308,7 @@ class MavlinkLink:
         """Vehicle seconds per wall second, from the last ~5 s of positions (1 before)."""
         with self._state_lock:
             pts = list(self._clock)
-        if len(pts) < 2 or pts[-1][0] - pts[0][0] < 0.2:
-            return 1.0
-        rate = (pts[-1][1] - pts[0][1]) / 1000.0 / (pts[-1][0] - pts[0][0])
-        return float(min(max(rate, 0.01), 1000.0))
+        return clock_rate(pts)
 
     def vehicle_seconds_since(self, wall: float) -> float:
         """Vehicle seconds elapsed since ``wall`` (a time.monotonic() value)."""
@@ -323,14 +353,7 @@ class MavlinkLink:
         self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
     ) -> Telemetry:
         """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
-        start = time.monotonic()
-        while True:
-            tel = self.telemetry()
-            if predicate(tel):
-                return tel
-            if self.vehicle_seconds_since(start) > vehicle_s and time.monotonic() - start > 1.0:
-                raise LinkError(f"{what}: not within {vehicle_s:g} vehicle seconds")
-            time.sleep(0.01)
+        return wait_for_telemetry(self, what, predicate, vehicle_s)
 
     # -- commands ---------------------------------------------------------------------
 

@@ -86,6 +86,8 @@ from companion.link import (
     Flavour,
     LinkError,
     Telemetry,
+    clock_rate,
+    wait_for_telemetry,
 )
 from missions import Mission
 from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
@@ -607,10 +609,7 @@ class MavsdkLink:
             return self._fixed_speedup
         with self._state_lock:
             pts = list(self._clock)
-        if len(pts) < 2 or pts[-1][0] - pts[0][0] < 0.2:
-            return 1.0
-        rate = (pts[-1][1] - pts[0][1]) / 1000.0 / (pts[-1][0] - pts[0][0])
-        return float(min(max(rate, 0.01), 1000.0))
+        return clock_rate(pts)
 
     @property
     def has_vehicle_clock(self) -> bool:
@@ -660,14 +659,7 @@ class MavsdkLink:
         self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
     ) -> Telemetry:
         """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
-        start = time.monotonic()
-        while True:
-            tel = self.telemetry()
-            if predicate(tel):
-                return tel
-            if self.vehicle_seconds_since(start) > vehicle_s and time.monotonic() - start > 1.0:
-                raise LinkError(f"{what}: not within {vehicle_s:g} vehicle seconds")
-            time.sleep(0.01)
+        return wait_for_telemetry(self, what, predicate, vehicle_s)
 
     # -- commands ---------------------------------------------------------------------
 
