@@ -376,7 +376,7 @@ class Agent:
             wanted, logp, value = decided
             action = self._safety_rules(wanted, readings, tel)
             velocity = velocity_setpoints(np.array([action]), self.mission.episode.speed)[0]
-            self._command(velocity, send_now=True)
+            self._command(velocity, send_now=True, tel=tel)
             # Telemetry in (the position this decision used arrived) -> setpoint out.
             self._decision_lag_ms.append(1e3 * (time.monotonic() - tel.received_wall))
             if self.learner is not None:
@@ -505,14 +505,16 @@ class Agent:
 
     # -- the setpoint thread ----------------------------------------------------------
 
-    def _command(self, velocity: np.ndarray, send_now: bool = False) -> None:
+    def _command(
+        self, velocity: np.ndarray, send_now: bool = False, tel: Telemetry | None = None
+    ) -> None:
         """The velocity the setpoint thread streams; ``send_now`` also sends it at once
         (clipped like every setpoint), so a decision does not wait for the next tick."""
         with self._shared.lock:
             self._shared.velocity = np.asarray(velocity, dtype=np.float64)
             commanding = self._shared.commanding
         if send_now and commanding:
-            tel = self.link.telemetry()
+            tel = tel if tel is not None else self.link.telemetry()
             if tel.pos_enu is not None:
                 self.link.send_velocity_enu(self._limit(np.asarray(velocity, float), tel))
 

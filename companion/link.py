@@ -428,7 +428,8 @@ class MavlinkLink:
     def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
         """One velocity setpoint, LOCAL_NED frame, velocity-only type_mask."""
         ve, vn, vu = (float(v) for v in vel_enu)
-        boot_ms = self.telemetry().time_boot_ms
+        with self._state_lock:  # only the clock; not a whole Telemetry snapshot per setpoint
+            boot_ms = self._boot_ms
         self._send(
             "set_position_target_local_ned_send",
             boot_ms & 0xFFFFFFFF,
