@@ -326,6 +326,10 @@ class AutopilotCounters:
     """Messages addressed to another system or component."""
     unhandled: int = 0
     """Messages of a type the autopilot does not act on."""
+    collisions: int = 0
+    """Contacts with a tower or another vehicle (each counted when it begins)."""
+    resets: int = 0
+    """Times the simulator put the vehicle back on the ground for a new episode."""
 
 
 class Autopilot:
@@ -354,12 +358,16 @@ class Autopilot:
         self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
         self.home_enu = np.asarray(config.home_enu, dtype=np.float64)
         self.pos_enu: FloatArray = self.home_enu.copy()
+        self._pos_lla: tuple[float, float, float] | None = None
         self.vel_enu: FloatArray = np.zeros(3)
         self.ground_up = float(self.home_enu[2])
         self.yaw = 0.0
         """Heading, radians from north clockwise (NED yaw); set by setpoints only."""
         self.now = 0.0
         self.battery = 1.0
+        self.crashed = False
+        """Hit something with ``episode.end_on_collision``: disarmed, falls, cannot arm
+        until the simulator resets it (``reset``)."""
         self._hold_enu: FloatArray = self.home_enu.copy()
         self._takeoff_up = float(self.home_enu[2])
         self._setpoint_vel_enu: FloatArray | None = None
@@ -397,6 +405,78 @@ class Autopilot:
             MAV.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
         }
         self._replies: list[Message] = []
+
+    def add_command(
+        self, command: int, handler: Callable[[tuple[float, ...], Message], int]
+    ) -> None:
+        """Answer ``command`` (COMMAND_LONG or COMMAND_INT) with ``handler(params, msg)``,
+        which returns the MAV_RESULT of the ACK: for commands the world, not the
+        autopilot, carries out (the simulator's episode control)."""
+        self._commands[command] = handler
+
+    # ----------------------------------------------------------- the simulator
+
+    def collide(self, what: str, crash: bool) -> None:
+        """A contact with ``what`` began. With ``crash`` the motors stop (disarmed, the
+        vehicle falls) and it stays out until ``reset``; without, it flies on."""
+        self.counters.collisions += 1
+        if not crash:
+            self._event(MAV.MAV_SEVERITY_WARNING, f"Collision with {what}")
+            return
+        self.crashed = True
+        self._event(MAV.MAV_SEVERITY_CRITICAL, f"Crash: hit {what}, disarming")
+        if self.armed:
+            self._disarm("crash")
+        else:
+            self._outbox.append(self.heartbeat())
+
+    def reset(self, home_enu: FloatArray) -> None:
+        """Back on the ground at ``home_enu`` for a new episode: disarmed, start mode, full
+        battery, no setpoints, not crashed; home and the EKF origin are announced again.
+        Parameters and stream rates stay, as they would across a real reboot."""
+        self.home_enu = np.asarray(home_enu, dtype=np.float64).copy()
+        self.pos_enu = self.home_enu.copy()
+        self.vel_enu = np.zeros(3)
+        self._pos_lla = None
+        self.ground_up = float(self.home_enu[2])
+        self.armed = False
+        self.crashed = False
+        self.mode = self._modes[_MODE_FOR[self.flavour]["initial"]]
+        self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
+        self.yaw = 0.0
+        self.battery = 1.0
+        self._hold_enu = self.home_enu.copy()
+        self._takeoff_up = float(self.home_enu[2])
+        self._setpoint_vel_enu = None
+        self._setpoint_pos_enu = None
+        self._last_setpoint_time = -math.inf
+        self._landed_time = None
+        self._flew = False
+        self._home_sent = False
+        self.counters.resets += 1
+        self._event(MAV.MAV_SEVERITY_NOTICE, "Simulator: reset for a new episode")
+        self._outbox.append(self.heartbeat())
+
+    def statustext(self, text: str, severity: int = MAV.MAV_SEVERITY_WARNING) -> None:
+        """A STATUSTEXT (cut to MAVLink's 50 characters) to every link."""
+        self._event(severity, text)
+
+    def episode_report(self, episode: int, map_number: int) -> None:
+        """NAMED_VALUE_INT ``EPISODE`` and ``MAP`` to every link: which episode (resets so
+        far) and which map (maps used so far, less one) the world is on."""
+        ms = self._time_boot_ms()
+        self._outbox.append(self.mav.named_value_int_encode(ms, b"EPISODE", episode))
+        self._outbox.append(self.mav.named_value_int_encode(ms, b"MAP", map_number))
+
+    @property
+    def keeps_altitude_floor(self) -> bool:
+        """Flying the client's setpoints in the air: the world holds it above the altitude
+        band's floor (the mission's minimum height), as the training world does."""
+        return (
+            self.armed
+            and self.landed_state == MAV.MAV_LANDED_STATE_IN_AIR
+            and self.mode.behaviour is Behaviour.GUIDED
+        )
 
     # ----------------------------------------------------------------- parameters
 
@@ -528,6 +608,9 @@ class Autopilot:
         if arm:
             if self.armed:
                 return MAV.MAV_RESULT_ACCEPTED
+            if self.crashed:
+                self._event(MAV.MAV_SEVERITY_CRITICAL, "PreArm: crashed, reset the vehicle")
+                return MAV.MAV_RESULT_DENIED
             if self.landed_state != MAV.MAV_LANDED_STATE_ON_GROUND:
                 return MAV.MAV_RESULT_DENIED
             if not self.mode.armable and not force:
@@ -779,11 +862,21 @@ class Autopilot:
         self._outbox.append(self.heartbeat())
 
     def update(
-        self, now: float, pos_enu: FloatArray, vel_enu: FloatArray, ground_up: float
+        self,
+        now: float,
+        pos_enu: FloatArray,
+        vel_enu: FloatArray,
+        ground_up: float,
+        lla: tuple[float, float, float] | None = None,
     ) -> None:
-        """Take the vehicle's true state after a physics tick and run the state machine."""
+        """Take the vehicle's true state after a physics tick and run the state machine.
+
+        ``lla`` is ``pos_enu`` already converted to (lat, lon, alt) from the mission's
+        origin, when the caller converted every vehicle at once; else it is converted when
+        a position message needs it."""
         dt = max(0.0, now - self.now)
         self.now = now
+        self._pos_lla = lla
         self.pos_enu = np.asarray(pos_enu, dtype=np.float64).copy()
         self.vel_enu = np.asarray(vel_enu, dtype=np.float64).copy()
         self.ground_up = float(ground_up)
@@ -792,7 +885,12 @@ class Autopilot:
         near_ground = self.height <= ON_GROUND_TOLERANCE
         touched_down = near_ground and abs(self.vel_enu[2]) < TOUCHDOWN_SPEED
         state = self.landed_state
-        if state == MAV.MAV_LANDED_STATE_TAKEOFF:
+        if not self.armed:
+            # Motors off: on the ground, or falling to it (a forced disarm or a crash).
+            if near_ground and state != MAV.MAV_LANDED_STATE_ON_GROUND:
+                self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
+                self._landed_time = now
+        elif state == MAV.MAV_LANDED_STATE_TAKEOFF:
             if self.pos_enu[2] >= self._takeoff_up - ARRIVED_TOLERANCE:
                 self.landed_state = MAV.MAV_LANDED_STATE_IN_AIR
                 self._event(MAV.MAV_SEVERITY_INFO, "Takeoff complete")
@@ -861,6 +959,9 @@ class Autopilot:
         """(3,) ENU m/s the vehicle's controllers ask of the physics now."""
         zero = np.zeros(3)
         if not self.armed:
+            # Motors off: a vehicle in the air drops (at the world's limits).
+            if self.height > ON_GROUND_TOLERANCE:
+                return np.array([0.0, 0.0, -self.config.max_speed])
             return zero
         state = self.landed_state
         if state == MAV.MAV_LANDED_STATE_ON_GROUND and not self._guided_climb():
@@ -928,10 +1029,18 @@ class Autopilot:
         )
         return float(lat), float(lon), float(alt)
 
+    def _position_lla(self) -> tuple[float, float, float]:
+        """The vehicle's own (lat, lon, alt), converted once per update."""
+        if self._pos_lla is None:
+            self._pos_lla = self._geodetic(self.pos_enu)
+        return self._pos_lla
+
     def heartbeat(self) -> Message:
         """HEARTBEAT with this flavour's mode encoding and the armed bit."""
         base = CUSTOM_MODE_ENABLED | (SAFETY_ARMED if self.armed else 0)
         status = MAV.MAV_STATE_ACTIVE if self.armed else MAV.MAV_STATE_STANDBY
+        if self.crashed:
+            status = MAV.MAV_STATE_EMERGENCY
         return self.mav.heartbeat_encode(
             MAV.MAV_TYPE_QUADROTOR,
             HEARTBEAT_AUTOPILOT[self.flavour],
@@ -964,7 +1073,7 @@ class Autopilot:
         )
 
     def _gps_raw_int(self) -> Message:
-        lat, lon, alt = self._geodetic(self.pos_enu)
+        lat, lon, alt = self._position_lla()
         speed = float(np.hypot(self.vel_enu[0], self.vel_enu[1]))
         cog = math.degrees(math.atan2(self.vel_enu[0], self.vel_enu[1])) % 360 if speed > 0.1 else 0
         return self.mav.gps_raw_int_encode(
@@ -989,7 +1098,7 @@ class Autopilot:
         return self.mav.local_position_ned_encode(self._time_boot_ms(), *pos_ned, *vel_ned)
 
     def _global_position_int(self) -> Message:
-        lat, lon, alt = self._geodetic(self.pos_enu)
+        lat, lon, alt = self._position_lla()
         vel_ned = enu_to_ned(self.vel_enu)
         return self.mav.global_position_int_encode(
             self._time_boot_ms(),

@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import functools
 import logging
+import math
 import random
 import socket
 import threading
@@ -30,11 +31,18 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from missions import Mission
 from sim_vehicle import dynamics
-from sim_vehicle._arrays import FloatArray
+from sim_vehicle._arrays import BoolArray, FloatArray
 from sim_vehicle.autopilot import Autopilot, AutopilotConfig, Flavour, Message
 from sim_vehicle.dynamics import PointMassState
-from sim_vehicle.payload import GeodeticFrame, encode_layout, encode_payload
-from sim_vehicle.swarm import Swarm, nearest_objects
+from sim_vehicle.payload import (
+    GeodeticFrame,
+    encode_gas,
+    encode_layout,
+    encode_nearest,
+    encode_neighbours,
+)
+from sim_vehicle.swarm import Swarm, colliding, nearest_objects
+from sim_vehicle.world import MapState, inside_area
 
 __all__ = ["LinkCounters", "MavlinkServer", "PortPlan", "SimWorld"]
 
@@ -43,6 +51,8 @@ log = logging.getLogger(__name__)
 MAVLINK2_MAGIC = 0xFD
 TCP_BUFFER_LIMIT = 1 << 20
 """Bytes queued to a TCP client that does not read before its frames are dropped."""
+MAX_DATAGRAM = 1400
+"""Bytes of frames one UDP datagram carries at most (below a 1500-byte MTU)."""
 MAX_UDP_PEERS = 8
 """Peers a UDP endpoint remembers; the oldest is forgotten first."""
 LOG_PERIOD = 5.0
@@ -51,6 +61,21 @@ PAYLOAD_RATE = 5.0
 """Default Hz (vehicle clock) of each vehicle's payload: gas, nearest object, neighbours."""
 LAYOUT_PERIOD = 5.0
 """Vehicle seconds between two sensor layouts (0.2 Hz); a new link gets one at once."""
+
+
+SIM_CMD_RESET = mavlink.MAV_CMD_USER_1
+"""31010, from MAVLink's user-defined command range: the simulator's episode reset."""
+RESET_WORLD, RESET_VEHICLE = 0, 1
+"""SIM_CMD_RESET param 1: the whole world (every vehicle) or only the commanded vehicle."""
+MAP_SCHEDULE, MAP_KEEP, MAP_NEW = 0, 1, 2
+"""SIM_CMD_RESET param 2: the mission's map schedule, this map, or a new map now."""
+
+
+def _whole(value: float) -> int | None:
+    """A command parameter as an integer choice: None for NaN, -1 for a non-integer."""
+    if math.isnan(value):
+        return None
+    return int(value) if math.isfinite(value) and value == int(value) else -1
 
 
 def free_base(stride: int, count: int, host: str = "127.0.0.1") -> int:
@@ -154,20 +179,30 @@ class SimWorld:
     """The swarm's map and start positions, flown at the physics rate with a ground floor.
 
     Unlike ``Swarm.step`` (a whole decision period inside the altitude band), vehicles here
-    stand on the terrain until they take off; the band's top is the ceiling.
+    stand on the terrain until they take off; the band's top is the ceiling, and its floor
+    holds only vehicles that fly a client's setpoints (``step``'s ``floor``). Contacts with
+    towers and other vehicles are found at every step (``contacts``); with the mission's
+    ``episode.end_on_collision`` a vehicle that hits something is out (no obstacle, no
+    collisions) until the next reset, as in ``Swarm``.
     """
 
     def __init__(self, mission: Mission, n_vehicles: int, rng: np.random.Generator) -> None:
         self.mission = mission
         self.swarm = Swarm(mission, rng, n_vehicles)
-        readings = self.swarm.reset()
-        starts = readings.positions.copy()
-        starts[:, 2] = self.ground(starts)
-        self.homes: FloatArray = starts.copy()
-        self.state = PointMassState(starts, np.zeros_like(starts))
         (e0, e1), (n0, n1) = mission.area.bounds
         self._en_low = np.array([e0, n0])
         self._en_high = np.array([e1, n1])
+        self.homes: FloatArray = np.zeros((n_vehicles, 3))
+        self.state = PointMassState(self.homes, self.homes)
+        self.active = np.ones(n_vehicles, dtype=bool)
+        """(n,) False for vehicles out of the episode after a crash."""
+        self._touching = np.zeros(n_vehicles, dtype=bool)
+        self.episode = 0
+        """Resets so far (0: the first episode, before any reset)."""
+        self.map_number = 0
+        """Maps used so far, less one (0: the first map)."""
+        self.reset()
+        self.episode = 0
         # Spawned after the swarm's own streams, so the map and homes of a seed stay as
         # they were; the payload's noise does not depend on how often it is read.
         self.noise_rng = rng.spawn(1)[0]
@@ -181,43 +216,163 @@ class SimWorld:
         heights: FloatArray = self.swarm.map.terrain.height(positions[:, :2])
         return heights
 
-    def step(self, vel_setpoints_enu: FloatArray, dt: float) -> None:
-        """Advance ``dt`` seconds toward (n, 3) ENU velocity setpoints."""
+    def reset(self, new_map: MapState | None = None) -> FloatArray:
+        """A new episode: every vehicle on the ground at a new start (the swarm's draw
+        around the source), all active. ``new_map`` replaces the map; without it the
+        mission's schedule (a new map every ``world.map_change_period`` episodes) applies,
+        as in offline training. Returns the (n, 3) new homes."""
+        before = self.swarm.map
+        readings = self.swarm.reset(map_state=new_map)
+        if self.swarm.map is not before:
+            self.map_number += 1
+        starts = readings.positions.copy()
+        starts[:, 2] = self.ground(starts)
+        self.homes = starts.copy()
+        self.state = PointMassState(starts, np.zeros_like(starts))
+        self.active[:] = True
+        self._touching[:] = False
+        self.episode += 1
+        return self.homes.copy()
+
+    def place(self, i: int, east_north: tuple[float, float] | None = None) -> FloatArray:
+        """Put vehicle i on the ground at ``east_north`` (default: its home), active again.
+
+        Raises ValueError naming the problem when the point is outside the area (less the
+        geofence margin) or within ``world.obstacles.start_clearance`` of a tower."""
+        if east_north is None:
+            point = self.homes[i, :2].copy()
+        else:
+            point = np.array(east_north, dtype=np.float64)
+            margin = self.mission.safety.geofence_margin
+            if (
+                not np.all(np.isfinite(point))
+                or not inside_area(self.mission, point[None, :], margin)[0]
+            ):
+                raise ValueError(
+                    f"east, north ({point[0]:g}, {point[1]:g}): outside the area less "
+                    f"safety.geofence_margin {margin:g} m"
+                )
+            towers = self.swarm.map.towers
+            clearance = self.mission.world.obstacles.start_clearance
+            if towers.count:
+                xyz = np.array([[point[0], point[1], 0.0]])
+                if towers.clearance(xyz).min() < clearance:
+                    raise ValueError(
+                        f"east, north ({point[0]:g}, {point[1]:g}): within "
+                        f"world.obstacles.start_clearance {clearance:g} m of a tower"
+                    )
+        home = np.array([point[0], point[1], 0.0])
+        home[2] = self.ground(home[None, :])[0]
+        self.homes[i] = home
+        positions = self.state.positions.copy()
+        velocities = self.state.velocities.copy()
+        positions[i], velocities[i] = home, 0.0
+        self.state = PointMassState(positions, velocities)
+        self.active[i] = True
+        self._touching[i] = False
+        return home.copy()
+
+    def step(
+        self, vel_setpoints_enu: FloatArray, dt: float, floor: BoolArray | None = None
+    ) -> None:
+        """Advance ``dt`` seconds toward (n, 3) ENU velocity setpoints. Vehicles in the
+        (n,) ``floor`` mask do not go below the altitude band's floor (one already below it
+        may climb, not sink)."""
         safety = self.mission.safety
         moved = dynamics.step(self.state, vel_setpoints_enu, dt, safety.max_accel, safety.max_speed)
         en = np.clip(moved.positions[:, :2], self._en_low, self._en_high)
         ground = self.ground(moved.positions)
-        lower = np.column_stack([np.broadcast_to(self._en_low, en.shape), ground])
-        upper = np.column_stack(
-            [np.broadcast_to(self._en_high, en.shape), ground + self.mission.area.altitude.max]
-        )
+        band = self.mission.area.altitude
+        low = ground
+        if floor is not None and floor.any():
+            keep = np.minimum(self.state.positions[:, 2], ground + band.min)
+            low = np.where(floor, np.maximum(ground, keep), ground)
+        lower = np.column_stack([np.broadcast_to(self._en_low, en.shape), low])
+        upper = np.column_stack([np.broadcast_to(self._en_high, en.shape), ground + band.max])
         self.state = dynamics.clip_to_bounds(moved, lower, upper)
+
+    def contacts(self) -> tuple[BoolArray, BoolArray]:
+        """(n,) masks of active vehicles whose contact with a tower, or with another
+        active vehicle, began at the last step (``Swarm``'s collision rule). With
+        ``episode.end_on_collision`` they are out from now on."""
+        tower_hit, uav_hit = colliding(
+            self.state.positions,
+            self.active,
+            self.mission.swarm.uav_radius,
+            self.swarm.map.towers,
+        )
+        touching = tower_hit | uav_hit
+        began = touching & ~self._touching
+        self._touching = touching
+        if began.any() and self.mission.episode.end_on_collision:
+            # Out of the episode: the motors stop where it hit, and it drops from there.
+            self.active &= ~began
+            velocities = np.where(began[:, None], 0.0, self.state.velocities)
+            self.state = PointMassState(self.state.positions, velocities)
+        return began & tower_hit, began & ~tower_hit
 
     def sense(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """What every vehicle's payload measures now: gas (n, k), nearest offset (n, 3) and
-        nearest clearance (n,), as in ``Swarm``'s readings (every vehicle is visible)."""
+        nearest clearance (n,), as in ``Swarm``'s readings (vehicles out after a crash are
+        no obstacle)."""
         positions = self.state.positions
         swarm = self.swarm
         gas = swarm.sensors.read(swarm.map.plume, positions, self.noise_rng)
-        visible = np.ones(self.n_vehicles, dtype=bool)
         offset, clearance, _ = nearest_objects(
-            positions, visible, self.mission.swarm.uav_radius, swarm.map.towers
+            positions, self.active, self.mission.swarm.uav_radius, swarm.map.towers
         )
         return gas, offset, clearance
 
 
 class _Link:
-    """One way to reach a client: a TCP connection or a UDP peer, with its own parser."""
+    """One way to reach a client: a TCP connection or a UDP peer, with its own parser.
+
+    Frames queue up and leave in one write per physics tick (``flush``), as a real
+    autopilot's serial or UDP buffer sends them: one syscall per link and tick instead of
+    one per frame, which is what made many vehicles fall behind real time.
+    """
 
     def __init__(
-        self, send: Callable[[bytes], None], name: str, signing_key: bytes | None = None
+        self,
+        write: Callable[[list[bytes]], None],
+        name: str,
+        signing_key: bytes | None = None,
     ) -> None:
-        self.send_bytes = send
+        self._write = write
+        self._pending: list[bytes] = []
         self.name = name
         self.signing_key = signing_key
         self.parser = _new_parser(signing_key)
         self.has_layout = False
         """Whether this link has been sent the payload's sensor layout."""
+
+    def send_bytes(self, data: bytes) -> None:
+        """Queue one frame; it leaves with the next ``flush``."""
+        self._pending.append(data)
+
+    def flush(self) -> None:
+        """Hand every queued frame to the socket, in order."""
+        if self._pending:
+            frames, self._pending = self._pending, []
+            self._write(frames)
+
+
+def _datagrams(frames: list[bytes]) -> list[bytes]:
+    """Whole frames packed into datagrams of at most MAX_DATAGRAM bytes (a larger frame
+    alone); MAVLink over UDP allows several frames per datagram and PX4 and ArduPilot
+    both send them so."""
+    out: list[bytes] = []
+    chunk: list[bytes] = []
+    size = 0
+    for frame in frames:
+        if chunk and size + len(frame) > MAX_DATAGRAM:
+            out.append(b"".join(chunk))
+            chunk, size = [], 0
+        chunk.append(frame)
+        size += len(frame)
+    if chunk:
+        out.append(b"".join(chunk))
+    return out
 
 
 def _new_parser(signing_key: bytes | None = None) -> mavlink.MAVLink:
@@ -267,7 +422,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
                 oldest = next(a for a in self.peers if a != self.fixed)
                 self.vehicle.links.remove(self.peers.pop(oldest))
             link = _Link(
-                lambda data: self._sendto(data, addr),
+                lambda frames: self._sendto(frames, addr),
                 f"udp {addr[0]}:{addr[1]}",
                 self.server.signing_key,
             )
@@ -275,9 +430,10 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
             self.vehicle.links.append(link)
         return link
 
-    def _sendto(self, data: bytes, addr: tuple[str, int]) -> None:
+    def _sendto(self, frames: list[bytes], addr: tuple[str, int]) -> None:
         if self.transport is not None:
-            self.transport.sendto(data, addr)
+            for datagram in _datagrams(frames):
+                self.transport.sendto(datagram, addr)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self.server._receive(self.vehicle, self._peer(addr[:2]), data)
@@ -341,7 +497,9 @@ class MavlinkServer:
                 autopilot.mav.signing.secret_key = signing_key
                 autopilot.mav.signing.sign_outgoing = True
                 autopilot.mav.signing.timestamp = _signing_timestamp()
-            self.vehicles.append(_Vehicle(i, autopilot))
+            vehicle = _Vehicle(i, autopilot)
+            autopilot.add_command(SIM_CMD_RESET, functools.partial(self._cmd_sim_reset, vehicle))
+            self.vehicles.append(vehicle)
         self.now = 0.0
         """Vehicle-clock seconds since start."""
         self.payload_rate = payload_rate
@@ -456,13 +614,13 @@ class MavlinkServer:
     ) -> None:
         peer = writer.get_extra_info("peername")
 
-        def send(data: bytes) -> None:
+        def send(frames: list[bytes]) -> None:
             if writer.is_closing():
                 return
             if writer.transport.get_write_buffer_size() > TCP_BUFFER_LIMIT:
-                vehicle.counters.dropped_out += 1
+                vehicle.counters.dropped_out += len(frames)
                 return
-            writer.write(data)
+            writer.write(b"".join(frames))
 
         task = asyncio.current_task()
         if task is not None:
@@ -520,6 +678,7 @@ class MavlinkServer:
                 continue
             for reply in replies:
                 link.send_bytes(reply.pack(autopilot.mav))
+        link.flush()
 
     def _log_bad(self, vehicle: _Vehicle, what: str) -> None:
         wall = time.monotonic()
@@ -557,19 +716,92 @@ class MavlinkServer:
         """One physics step: setpoints -> world -> autopilots -> telemetry on every link."""
         if dt > 0:
             setpoints = np.stack([v.autopilot.velocity_setpoint_enu for v in self.vehicles])
-            self.world.step(setpoints, dt)
+            floor = np.array([v.autopilot.keeps_altitude_floor for v in self.vehicles])
+            self.world.step(setpoints, dt, floor)
             self.now += dt
+            self._collisions()
         state = self.world.state
         ground = self.world.ground(state.positions)
+        # One vectorized geodetic conversion for every vehicle (pymap3d costs the same for
+        # one point as for fifty) instead of one per position message.
+        lla = self.frame.to_geodetic(state.positions)
         for vehicle in self.vehicles:
             i = vehicle.index
             autopilot = vehicle.autopilot
-            autopilot.update(self.now, state.positions[i], state.velocities[i], float(ground[i]))
+            autopilot.update(
+                self.now,
+                state.positions[i],
+                state.velocities[i],
+                float(ground[i]),
+                lla=(float(lla[i, 0]), float(lla[i, 1]), float(lla[i, 2])),
+            )
             # Like ArduPilot SITL, a vehicle says nothing until someone listens; its events
             # wait (a few) in the autopilot's outbox.
             if vehicle.links:
                 self._broadcast(vehicle, autopilot.outbox(self.now))
         self._payload_tick()
+        for vehicle in self.vehicles:
+            for link in vehicle.links:
+                link.flush()
+
+    def _collisions(self) -> None:
+        tower_hit, uav_hit = self.world.contacts()
+        if not (tower_hit.any() or uav_hit.any()):
+            return
+        crash = self.mission.episode.end_on_collision
+        positions = self.world.state.positions
+        for i in np.flatnonzero(tower_hit | uav_hit):
+            if tower_hit[i]:
+                what = "a tower"
+            else:
+                others = np.delete(np.arange(self.world.n_vehicles), i)
+                gaps = np.linalg.norm(positions[others] - positions[i], axis=1)
+                what = f"vehicle {int(others[gaps.argmin()]) + 1}"
+            self.vehicles[i].autopilot.collide(what, crash)
+
+    # ---------------------------------------------------------------- episodes
+
+    def _cmd_sim_reset(self, vehicle: _Vehicle, params: tuple[float, ...], msg: Message) -> int:
+        """SIM_CMD_RESET (docs/sim_vehicle.md, "Episodes"): a new episode for the whole
+        world or this vehicle, with the map kept, scheduled or new."""
+        scope, map_choice = _whole(params[0]), _whole(params[1])
+        autopilot = vehicle.autopilot
+        if scope == RESET_VEHICLE:
+            if map_choice not in (None, MAP_SCHEDULE):
+                autopilot.statustext("Reset: a vehicle reset keeps the map (param 2 = 0)")
+                return mavlink.MAV_RESULT_DENIED
+            east, north = params[4], params[5]
+            where = None if math.isnan(east) and math.isnan(north) else (east, north)
+            try:
+                home = self.world.place(vehicle.index, where)
+            except ValueError as exc:
+                autopilot.statustext(f"Reset: {exc}"[:50])
+                return mavlink.MAV_RESULT_DENIED
+            autopilot.reset(home)
+            return mavlink.MAV_RESULT_ACCEPTED
+        if scope != RESET_WORLD:
+            autopilot.statustext("Reset: param 1 is 0 (world) or 1 (vehicle)")
+            return mavlink.MAV_RESULT_DENIED
+        new_map: MapState | None
+        if map_choice in (None, MAP_SCHEDULE):
+            new_map = None
+        elif map_choice == MAP_KEEP:
+            new_map = self.world.swarm.map
+        elif map_choice == MAP_NEW:
+            seed = params[2]
+            if not (math.isnan(seed) or (seed >= 0 and seed == int(seed))):
+                autopilot.statustext("Reset: param 3 (map seed) is NaN or an integer >= 0")
+                return mavlink.MAV_RESULT_DENIED
+            new_map = self.world.swarm.draw_map(None if math.isnan(seed) else int(seed))
+        else:
+            autopilot.statustext("Reset: param 2 is 0 (schedule), 1 (keep) or 2 (new map)")
+            return mavlink.MAV_RESULT_DENIED
+        homes = self.world.reset(new_map)
+        for other in self.vehicles:
+            other.autopilot.reset(homes[other.index])
+            other.autopilot.episode_report(self.world.episode, self.world.map_number)
+        log.info("episode %d on map %d", self.world.episode, self.world.map_number)
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _broadcast(self, vehicle: _Vehicle, messages: list[Message]) -> None:
         if not messages or not vehicle.links:
@@ -600,9 +832,11 @@ class MavlinkServer:
         gas, offset, clearance = self.world.sense()
         positions = self.world.state.positions
         ids = np.arange(1, self.world.n_vehicles + 1)
+        # Every vehicle's ADSB_VEHICLE is the same for all its neighbours: encode each one
+        # once (one geodetic conversion for all), pack it per sender below.
+        adsb = encode_neighbours(self.vehicles[0].autopilot.mav, positions, ids, self.frame)
         for vehicle in listened:
             i = vehicle.index
-            others = ids != i + 1
             autopilot = vehicle.autopilot
             mav = autopilot.mav
             fresh = [link for link in vehicle.links if layout_due or not link.has_layout]
@@ -613,15 +847,16 @@ class MavlinkServer:
                         link.send_bytes(data)
                 for link in fresh:
                     link.has_layout = True
-            messages = encode_payload(
-                mav,
-                time_usec=time_usec,
-                gas=gas[i],
-                nearest_offset=offset[i],
-                nearest_clearance=float(clearance[i]),
-                neighbours_enu=positions[others],
-                neighbour_ids=ids[others],
-                frame=self.frame,
-                body_rpy=(0.0, 0.0, autopilot.yaw),
-            )
+            messages = [
+                *encode_gas(mav, gas[i], time_usec),
+                encode_nearest(
+                    mav,
+                    offset[i],
+                    float(clearance[i]),
+                    time_usec,
+                    body_rpy=(0.0, 0.0, autopilot.yaw),
+                ),
+                *adsb[:i],
+                *adsb[i + 1 :],
+            ]
             self._broadcast(vehicle, messages)

@@ -101,6 +101,26 @@ def nearest_objects(
     return offset, clearance, is_uav
 
 
+def colliding(
+    positions: FloatArray, active: BoolArray, uav_radius: float, towers: Towers
+) -> tuple[BoolArray, BoolArray]:
+    """Which ``active`` (n,) UAVs at (n, 3) ENU ``positions`` touch a tower, and which touch
+    another active UAV: clearance <= ``uav_radius`` (towers: horizontal distance to the axis
+    <= tower radius + uav_radius; UAVs: centre distance <= 2 uav_radius)."""
+    n = positions.shape[0]
+    tower_hit = np.zeros(n, dtype=bool)
+    if towers.count:
+        dist2 = cdist(positions[:, :2], towers.centres, "sqeuclidean")
+        tower_hit = (dist2 <= (towers.radius + uav_radius) ** 2).any(axis=1) & active
+    uav_hit = np.zeros(n, dtype=bool)
+    idx = np.flatnonzero(active)
+    if idx.size > 1:
+        sub = positions[idx]
+        close = cdist(sub, sub, "sqeuclidean") <= (2.0 * uav_radius) ** 2
+        uav_hit[idx] = close.sum(axis=1) > 1  # every UAV is "close" to itself
+    return tower_hit, uav_hit
+
+
 class Swarm:
     """n point-mass UAVs with gas sensors in a world whose map changes now and then."""
 
@@ -172,6 +192,12 @@ class Swarm:
         self._readings = self._read(self._state, np.zeros(self.n_agents, dtype=bool), self._active)
         return self._readings
 
+    def draw_map(self, seed: int | None = None) -> MapState:
+        """A new map for ``reset(map_state=...)``: the next of this swarm's map stream, or
+        the map that ``seed`` draws (the same seed, the same map)."""
+        rng = self._map_rng if seed is None else np.random.default_rng(seed)
+        return generate_map(self.mission, rng)
+
     def _use_map(self, map_state: MapState) -> None:
         self._map = map_state
         self._sensors = GasSensors(self._offsets, map_state.noise_std)
@@ -232,18 +258,10 @@ class Swarm:
 
     def _colliding(self, positions: FloatArray, active: BoolArray) -> BoolArray:
         """(n,) active UAVs whose clearance to a tower or another active UAV is <= uav_radius."""
-        r_uav = self.mission.swarm.uav_radius
-        hit = np.zeros(self.n_agents, dtype=bool)
-        towers = self._map.towers
-        if towers.count:
-            dist2 = cdist(positions[:, :2], towers.centres, "sqeuclidean")
-            hit |= (dist2 <= (towers.radius + r_uav) ** 2).any(axis=1)
-        idx = np.flatnonzero(active)
-        if idx.size > 1:
-            sub = positions[idx]
-            close = cdist(sub, sub, "sqeuclidean") <= (2.0 * r_uav) ** 2
-            hit[idx] |= close.sum(axis=1) > 1  # every UAV is "close" to itself
-        result: BoolArray = hit & active
+        tower_hit, uav_hit = colliding(
+            positions, active, self.mission.swarm.uav_radius, self._map.towers
+        )
+        result: BoolArray = tower_hit | uav_hit
         return result
 
     def _read(self, state: PointMassState, collided: BoolArray, visible: BoolArray) -> Readings:
