@@ -17,6 +17,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -234,11 +235,24 @@ STREAMABLE = (
     MAV.MAVLINK_MSG_ID_BATTERY_STATUS,
     MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    MAV.MAVLINK_MSG_ID_SYSTEM_TIME,
+    MAV.MAVLINK_MSG_ID_TIMESYNC,
 )
+NEEDS_POSITION = frozenset(
+    {
+        MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        MAV.MAVLINK_MSG_ID_HOME_POSITION,
+        MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    }
+)
+"""Not sent, and not given on request, before the position estimate is good."""
 DEFAULT_RATES: dict[Flavour, dict[int, float]] = {
-    "ardupilot": {MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0},
+    # ArduPilot asks its links for TIMESYNC every 10 s, streams asked for or not.
+    "ardupilot": {MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0, MAV.MAVLINK_MSG_ID_TIMESYNC: 0.1},
     "px4": {
         MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
         MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
         MAV.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
         MAV.MAVLINK_MSG_ID_ATTITUDE: 10.0,
@@ -263,16 +277,27 @@ DATA_STREAMS: dict[int, tuple[int, ...]] = {
     MAV.MAV_DATA_STREAM_EXTRA3: (
         MAV.MAVLINK_MSG_ID_BATTERY_STATUS,
         MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        MAV.MAVLINK_MSG_ID_SYSTEM_TIME,
     ),
 }
 
-# ArduPilot's per-link stream-rate parameters (first MAVLink link; SR0_* before 4.7), Hz.
-ARDUPILOT_STREAM_PARAMS: dict[str, int] = {
-    "MAV1_EXT_STAT": MAV.MAV_DATA_STREAM_EXTENDED_STATUS,
-    "MAV1_POSITION": MAV.MAV_DATA_STREAM_POSITION,
-    "MAV1_EXTRA1": MAV.MAV_DATA_STREAM_EXTRA1,
-    "MAV1_EXTRA3": MAV.MAV_DATA_STREAM_EXTRA3,
+CHANNELS = (1, 2, 3)
+"""MAVLink channels of a vehicle, each with its own stream rates, as ArduPilot keeps them
+per serial port (MAVn_*) and PX4 per MAVLink instance. The simulator's TCP server is
+channel 1, its UDP endpoint to a listening client 2 and its UDP server 3."""
+# ArduPilot's per-channel stream-rate parameters (MAVn_*; SRn-1_* before 4.7), Hz.
+_STREAM_SUFFIXES: dict[str, int] = {
+    "EXT_STAT": MAV.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "POSITION": MAV.MAV_DATA_STREAM_POSITION,
+    "EXTRA1": MAV.MAV_DATA_STREAM_EXTRA1,
+    "EXTRA3": MAV.MAV_DATA_STREAM_EXTRA3,
 }
+ARDUPILOT_STREAM_PARAMS: dict[str, tuple[int, int]] = {
+    f"MAV{channel}_{suffix}": (channel, stream)
+    for channel in CHANNELS
+    for suffix, stream in _STREAM_SUFFIXES.items()
+}
+"""Parameter name -> (channel, REQUEST_DATA_STREAM stream id)."""
 
 ON_GROUND_TOLERANCE = 0.02
 """Height above the ground (m) under which the land detector says landed..."""
@@ -310,10 +335,22 @@ class AutopilotConfig:
     """Highest height above the ground the world allows (mission altitude band max), m."""
     max_accel: float = 3.0
     """The world's acceleration limit (mission safety.max_accel), m/s²: where holds brake."""
+    gps_delay: float = 0.0
+    """Vehicle seconds from boot to a 3D GPS fix (ArduCopter SITL here: about 10 s)."""
+    ekf_delay: float = 0.0
+    """Vehicle seconds from boot until the position estimate is good (at least
+    ``gps_delay``; ArduCopter SITL here: pre-arm healthy ~24 s, EKF on GPS ~41 s). Until
+    then no position messages, no home, and arming is refused."""
+    boot_unix_time: float | None = None
+    """Wall-clock (UNIX) seconds at boot for SYSTEM_TIME; None: the time of construction."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
             raise ValueError(f"system_id: expected 1..255, got {self.system_id}")
+        for name in ("gps_delay", "ekf_delay"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected seconds >= 0, got {value}")
         if self.flavour not in MODES:
             raise ValueError(f"flavour: expected px4 or ardupilot, got {self.flavour!r}")
 
@@ -365,6 +402,9 @@ class Autopilot:
         """Heading, radians from north clockwise (NED yaw); set by setpoints only."""
         self.now = 0.0
         self.battery = 1.0
+        self._boot_unix = (
+            time.time() if config.boot_unix_time is None else float(config.boot_unix_time)
+        )
         self.crashed = False
         """Hit something with ``episode.end_on_collision``: disarmed, falls, cannot arm
         until the simulator resets it (``reset``)."""
@@ -377,8 +417,13 @@ class Autopilot:
         self._landed_time: float | None = None
         self._flew = False
         self._outbox: list[Message] = []
-        self._rates: dict[int, float] = dict(DEFAULT_RATES[self.flavour])
-        self._next_due: dict[int, float] = {}
+        self._rates: dict[int, dict[int, float]] = {
+            channel: dict(DEFAULT_RATES[self.flavour]) for channel in CHANNELS
+        }
+        """Per channel: message id -> Hz."""
+        self._next_due: dict[int, dict[int, float]] = {channel: {} for channel in CHANNELS}
+        self._channel = CHANNELS[0]
+        """The channel of the message being handled."""
         self._home_sent = False
         self._builders: dict[int, Callable[[], Message]] = {
             MAV.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
@@ -392,6 +437,8 @@ class Autopilot:
             MAV.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
             MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            MAV.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+            MAV.MAVLINK_MSG_ID_TIMESYNC: self._timesync_request,
         }
         self._commands: dict[int, Callable[[tuple[float, ...], Message], int]] = {
             MAV.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -469,6 +516,28 @@ class Autopilot:
         self._outbox.append(self.mav.named_value_int_encode(ms, b"MAP", map_number))
 
     @property
+    def gps_fixed(self) -> bool:
+        """The simulated GPS has a 3D fix (``AutopilotConfig.gps_delay`` has passed)."""
+        return self.now >= self.config.gps_delay
+
+    @property
+    def position_ok(self) -> bool:
+        """The position estimate is good (GPS fixed and ``ekf_delay`` passed): position
+        messages and home go out, and the vehicle may arm."""
+        return self.gps_fixed and self.now >= self.config.ekf_delay
+
+    def _not_ready_text(self) -> str:
+        if self.flavour == "ardupilot":
+            return (
+                "PreArm: GPS 1: Bad fix" if not self.gps_fixed else "PreArm: Need Position Estimate"
+            )
+        return (
+            "Preflight Fail: GPS fix not found"
+            if not self.gps_fixed
+            else ("Preflight Fail: No valid position estimate")
+        )
+
+    @property
     def keeps_altitude_floor(self) -> bool:
         """Flying the client's setpoints in the air: the world holds it above the altitude
         band's floor (the mission's minimum height), as the training world does."""
@@ -543,9 +612,13 @@ class Autopilot:
 
     # ------------------------------------------------------------------- input
 
-    def handle(self, msg: Message, now: float) -> list[Message]:
-        """Act on one received message; the replies go back on the link it came from."""
+    def handle(self, msg: Message, now: float, channel: int = CHANNELS[0]) -> list[Message]:
+        """Act on one message received on ``channel``; the replies go back on the link it
+        came from. Stream-rate requests apply to that channel only."""
+        if channel not in self._rates:
+            raise ValueError(f"channel: expected one of {CHANNELS}, got {channel}")
         self.now = now
+        self._channel = channel
         self._replies = []
         target = getattr(msg, "target_system", 0)
         component = getattr(msg, "target_component", 0)
@@ -563,6 +636,7 @@ class Autopilot:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
+            "TIMESYNC": self._on_timesync,
         }.get(kind)
         if handler is None:
             if kind != "HEARTBEAT":
@@ -610,6 +684,9 @@ class Autopilot:
                 return MAV.MAV_RESULT_ACCEPTED
             if self.crashed:
                 self._event(MAV.MAV_SEVERITY_CRITICAL, "PreArm: crashed, reset the vehicle")
+                return MAV.MAV_RESULT_DENIED
+            if not self.position_ok:
+                self._event(MAV.MAV_SEVERITY_CRITICAL, self._not_ready_text())
                 return MAV.MAV_RESULT_DENIED
             if self.landed_state != MAV.MAV_LANDED_STATE_ON_GROUND:
                 return MAV.MAV_RESULT_DENIED
@@ -695,19 +772,23 @@ class Autopilot:
         msg_id, interval_us = _int_param(params[0], -1), params[1]
         if msg_id not in STREAMABLE or not math.isfinite(interval_us):
             return MAV.MAV_RESULT_DENIED
+        rates = self._rates[self._channel]
         if interval_us < 0:
-            self._rates[msg_id] = 0.0
+            rates[msg_id] = 0.0
         elif interval_us == 0:
-            self._rates[msg_id] = DEFAULT_RATES[self.flavour].get(msg_id, 0.0)
+            rates[msg_id] = DEFAULT_RATES[self.flavour].get(msg_id, 0.0)
         else:
-            self._rates[msg_id] = 1e6 / interval_us
-        self._next_due.pop(msg_id, None)
+            rates[msg_id] = 1e6 / interval_us
+        self._next_due[self._channel].pop(msg_id, None)
         return MAV.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, params: tuple[float, ...], msg: Message) -> int:
-        builder = self._builders.get(_int_param(params[0], -1))
+        msg_id = _int_param(params[0], -1)
+        builder = self._builders.get(msg_id)
         if builder is None:
             return MAV.MAV_RESULT_DENIED
+        if msg_id in NEEDS_POSITION and not self.position_ok:
+            return MAV.MAV_RESULT_FAILED  # no home or position yet, as both autopilots say
         self._replies.append(builder())
         return MAV.MAV_RESULT_ACCEPTED
 
@@ -716,6 +797,8 @@ class Autopilot:
         return MAV.MAV_RESULT_ACCEPTED
 
     def _cmd_get_home_position(self, params: tuple[float, ...], msg: Message) -> int:
+        if not self.position_ok:
+            return MAV.MAV_RESULT_FAILED
         self._replies.append(self._home_position())
         return MAV.MAV_RESULT_ACCEPTED
 
@@ -729,17 +812,23 @@ class Autopilot:
             else [msg.req_stream_id]
         )
         for stream in streams:
-            self._set_stream_rate(stream, rate)
-            for name, stream_id in ARDUPILOT_STREAM_PARAMS.items():
-                if stream_id == stream:
+            self._set_stream_rate(self._channel, stream, rate)
+            for name, (channel, stream_id) in ARDUPILOT_STREAM_PARAMS.items():
+                if (channel, stream_id) == (self._channel, stream):
                     self.params[name] = (round(rate), self.params[name][1])
 
-    def _set_stream_rate(self, stream: int, rate: float) -> None:
+    def _set_stream_rate(self, channel: int, stream: int, rate: float) -> None:
         for msg_id in DATA_STREAMS.get(stream, ()):
-            self._rates[msg_id] = rate
-            self._next_due.pop(msg_id, None)
+            self._rates[channel][msg_id] = rate
+            self._next_due[channel].pop(msg_id, None)
 
     # -------------------------------------------------------------- parameters in
+
+    def _on_timesync(self, msg: Message) -> None:
+        # A request (tc1 = 0) is answered with this vehicle's clock in ns and the asker's
+        # ts1 echoed; answers to this vehicle's own requests need nothing done here.
+        if msg.tc1 == 0:
+            self._replies.append(self.mav.timesync_encode(round(self.now * 1e9), msg.ts1))
 
     def _on_param_request_list(self, msg: Message) -> None:
         self._replies.extend(self._param_value(name) for name in self.params)
@@ -761,7 +850,7 @@ class Autopilot:
         value = self._decode_param(name, msg.param_value)
         self.params[name] = (value, self.params[name][1])
         if self.flavour == "ardupilot" and name in ARDUPILOT_STREAM_PARAMS:
-            self._set_stream_rate(ARDUPILOT_STREAM_PARAMS[name], max(0.0, value))
+            self._set_stream_rate(*ARDUPILOT_STREAM_PARAMS[name], max(0.0, value))
         # A PARAM_VALUE confirms the new value on every link, as both autopilots do.
         self._outbox.append(self._param_value(name))
 
@@ -993,22 +1082,36 @@ class Autopilot:
 
     # ----------------------------------------------------------------- telemetry
 
-    def outbox(self, now: float) -> list[Message]:
-        """Everything to send on every link now: events, then the telemetry that is due."""
+    def outbox(self, now: float, channel: int = CHANNELS[0]) -> list[Message]:
+        """Everything to send now for a vehicle with links on one channel only: the
+        events, then that channel's telemetry that is due."""
+        return self.events(now) + self.due(now, channel)
+
+    def events(self, now: float) -> list[Message]:
+        """What goes to every link of every channel now: events (mode changes, STATUSTEXT,
+        confirmed parameters), and home and the EKF origin once they are known."""
         self.now = now
         out, self._outbox = self._outbox, []
-        if not self._home_sent:
+        if not self._home_sent and self.position_ok:
             # ArduPilot and PX4 both announce home and the EKF origin once they have them.
             self._home_sent = True
             out += [self._home_position(), self._gps_global_origin()]
-        for msg_id, rate in self._rates.items():
-            if rate <= 0:
+        return out
+
+    def due(self, now: float, channel: int) -> list[Message]:
+        """The telemetry due now on ``channel`` at its stream rates."""
+        self.now = now
+        out: list[Message] = []
+        ready = self.position_ok
+        next_due = self._next_due[channel]
+        for msg_id, rate in self._rates[channel].items():
+            if rate <= 0 or (not ready and msg_id in NEEDS_POSITION):
                 continue
-            due = self._next_due.get(msg_id, now)
-            if now + 1e-9 >= due:
+            when = next_due.get(msg_id, now)
+            if now + 1e-9 >= when:
                 out.append(self._builders[msg_id]())
                 # Never fall behind by more than one period after a stall.
-                self._next_due[msg_id] = max(due + 1.0 / rate, now)
+                next_due[msg_id] = max(when + 1.0 / rate, now)
         return out
 
     def _event(self, severity: int, text: str) -> None:
@@ -1054,12 +1157,17 @@ class Autopilot:
         enabled = SENSORS_PRESENT
         if self.flavour == "ardupilot" and not self.param("FENCE_ENABLE"):
             enabled &= ~SENSOR_GEOFENCE
+        health = SENSORS_PRESENT
+        if not self.gps_fixed:
+            health &= ~SENSOR_GPS
+        if not self.position_ok:
+            health &= ~SENSOR_PREARM
         voltage = BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self.battery
         current = 1500 if self.armed else 50  # cA
         return self.mav.sys_status_encode(
             SENSORS_PRESENT,
             enabled,
-            SENSORS_PRESENT,
+            health,
             200,
             int(voltage * 1000),
             current,
@@ -1073,6 +1181,10 @@ class Autopilot:
         )
 
     def _gps_raw_int(self) -> Message:
+        if not self.gps_fixed:
+            return self.mav.gps_raw_int_encode(
+                int(self.now * 1e6), MAV.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 0, 0
+            )
         lat, lon, alt = self._position_lla()
         speed = float(np.hypot(self.vel_enu[0], self.vel_enu[1]))
         cog = math.degrees(math.atan2(self.vel_enu[0], self.vel_enu[1])) % 360 if speed > 0.1 else 0
@@ -1088,6 +1200,13 @@ class Autopilot:
             round(cog * 100),
             16,
         )
+
+    def _system_time(self) -> Message:
+        unix_us = round((self._boot_unix + self.now) * 1e6)
+        return self.mav.system_time_encode(unix_us, self._time_boot_ms())
+
+    def _timesync_request(self) -> Message:
+        return self.mav.timesync_encode(0, round(self.now * 1e9))
 
     def _attitude(self) -> Message:
         return self.mav.attitude_encode(self._time_boot_ms(), 0.0, 0.0, _wrap(self.yaw), 0, 0, 0)

@@ -40,6 +40,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             payload_rate=args.payload_rate,
             signing_key=_read_key(args.signing_key) if args.signing_key else None,
+            gps_delay=args.gps_delay,
+            ekf_delay=args.ekf_delay,
         )
         asyncio.run(_serve(server, args.duration))
     except (MissionError, ValueError, OSError) as exc:
@@ -113,6 +115,19 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=5.0,
         help="payload messages (gas, nearest object, neighbours) per second, 0 for none",
+    )
+    p.add_argument(
+        "--gps-delay",
+        type=float,
+        default=0.0,
+        help="vehicle seconds to a GPS fix (ArduCopter SITL: ~10; default 0)",
+    )
+    p.add_argument(
+        "--ekf-delay",
+        type=float,
+        default=0.0,
+        help="vehicle seconds to a good position estimate: no position, no home, no arming "
+        "before (ArduCopter SITL: ~24 to 41; default 0)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the world (map, homes)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")

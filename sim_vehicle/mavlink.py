@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from missions import Mission
 from sim_vehicle import dynamics
 from sim_vehicle._arrays import BoolArray, FloatArray
-from sim_vehicle.autopilot import Autopilot, AutopilotConfig, Flavour, Message
+from sim_vehicle.autopilot import CHANNELS, Autopilot, AutopilotConfig, Flavour, Message
 from sim_vehicle.dynamics import PointMassState
 from sim_vehicle.payload import (
     GeodeticFrame,
@@ -49,6 +49,8 @@ __all__ = ["LinkCounters", "MavlinkServer", "PortPlan", "SimWorld"]
 log = logging.getLogger(__name__)
 
 MAVLINK2_MAGIC = 0xFD
+TCP_CHANNEL, UDP_CLIENT_CHANNEL, UDP_SERVER_CHANNEL = CHANNELS
+"""Each endpoint is one MAVLink channel of the vehicle, with its own stream rates."""
 TCP_BUFFER_LIMIT = 1 << 20
 """Bytes queued to a TCP client that does not read before its frames are dropped."""
 MAX_DATAGRAM = 1400
@@ -337,7 +339,11 @@ class _Link:
         write: Callable[[list[bytes]], None],
         name: str,
         signing_key: bytes | None = None,
+        channel: int = TCP_CHANNEL,
     ) -> None:
+        self.channel = channel
+        """The vehicle's MAVLink channel this link is on (its endpoint's): stream rates
+        are kept per channel."""
         self._write = write
         self._pending: list[bytes] = []
         self.name = name
@@ -425,6 +431,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
                 lambda frames: self._sendto(frames, addr),
                 f"udp {addr[0]}:{addr[1]}",
                 self.server.signing_key,
+                UDP_CLIENT_CHANNEL if self.fixed is not None else UDP_SERVER_CHANNEL,
             )
             self.peers[addr] = link
             self.vehicle.links.append(link)
@@ -458,7 +465,11 @@ class MavlinkServer:
         seed: int = 0,
         payload_rate: float = PAYLOAD_RATE,
         signing_key: bytes | None = None,
+        gps_delay: float = 0.0,
+        ekf_delay: float = 0.0,
     ) -> None:
+        """``gps_delay`` and ``ekf_delay``: vehicle seconds from boot to a GPS fix and to
+        a good position estimate (``AutopilotConfig``); 0 (the default) is ready at once."""
         n = mission.swarm.n_uavs if n_vehicles is None else n_vehicles
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key: a MAVLink 2 key is 32 bytes, got {len(signing_key)}")
@@ -491,6 +502,8 @@ class MavlinkServer:
                 max_speed=mission.safety.max_speed,
                 max_altitude=mission.area.altitude.max,
                 max_accel=mission.safety.max_accel,
+                gps_delay=gps_delay,
+                ekf_delay=ekf_delay,
             )
             autopilot = Autopilot(config)
             if signing_key is not None:
@@ -626,7 +639,7 @@ class MavlinkServer:
         if task is not None:
             self._client_tasks.add(task)
             task.add_done_callback(self._client_tasks.discard)
-        link = _Link(send, f"tcp {peer}", self.signing_key)
+        link = _Link(send, f"tcp {peer}", self.signing_key, TCP_CHANNEL)
         vehicle.links.append(link)
         vehicle.counters.clients += 1
         self._writers.add(writer)
@@ -671,7 +684,7 @@ class MavlinkServer:
                 continue
             counters.frames += 1
             try:
-                replies = autopilot.handle(msg, self.now)
+                replies = autopilot.handle(msg, self.now, link.channel)
             except Exception as exc:  # one bad message must not take the vehicle down
                 counters.handler_errors += 1
                 log.warning("vehicle %d: %s raised %r", vehicle.index, msg.get_type(), exc)
@@ -738,7 +751,11 @@ class MavlinkServer:
             # Like ArduPilot SITL, a vehicle says nothing until someone listens; its events
             # wait (a few) in the autopilot's outbox.
             if vehicle.links:
-                self._broadcast(vehicle, autopilot.outbox(self.now))
+                self._broadcast(vehicle, autopilot.events(self.now))
+                for channel in {link.channel for link in vehicle.links}:
+                    due = autopilot.due(self.now, channel)
+                    if due:
+                        self._broadcast(vehicle, due, channel)
         self._payload_tick()
         for vehicle in self.vehicles:
             for link in vehicle.links:
@@ -803,13 +820,17 @@ class MavlinkServer:
         log.info("episode %d on map %d", self.world.episode, self.world.map_number)
         return mavlink.MAV_RESULT_ACCEPTED
 
-    def _broadcast(self, vehicle: _Vehicle, messages: list[Message]) -> None:
-        if not messages or not vehicle.links:
+    def _broadcast(
+        self, vehicle: _Vehicle, messages: list[Message], channel: int | None = None
+    ) -> None:
+        """Pack each message once and queue it on every link (of ``channel`` only)."""
+        links = [k for k in vehicle.links if channel is None or k.channel == channel]
+        if not messages or not links:
             return
         mav = vehicle.autopilot.mav
         for msg in messages:
             data = msg.pack(mav)
-            for link in vehicle.links:
+            for link in links:
                 link.send_bytes(data)
 
     # ---------------------------------------------------------------- payload

@@ -418,3 +418,32 @@ def test_a_polygon_area_is_fenced_by_its_edges_not_its_box(heading: tuple[float,
     assert mission.area.contains(float(final[0]), float(final[1]))
     # It was stopped by the roof, well inside the box corner it was heading for.
     assert final[1] < 28.0 - 2.0 and abs(final[0]) < 28.0 - 2.0
+
+
+def test_waits_for_a_gps_fix_and_position_estimate_before_taking_control(tmp_path: Path) -> None:
+    # Prepare: a vehicle that boots as a SITL does, with no fix for 4 and no position
+    # estimate (no position, no home, arming refused) for 10 vehicle seconds (2 s wall).
+    fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
+    mission = load_mission("quick", fixed)
+    sim = Sim("ardupilot", mission=mission)
+    sim.server.stop()
+    sim.server = MavlinkServer(
+        mission, n_vehicles=1, flavour="ardupilot", speedup=SPEEDUP, ports=sim.ports,
+        gps_delay=4.0, ekf_delay=10.0,
+    )  # fmt: skip
+    sim.server.start()
+    try:
+        assert sim.server.now < 10.0  # the companion starts before the estimate is good
+        summary = fly(
+            sim, tmp_path, "--policy", "gradient", "--ready-timeout", "20",
+            "--set", "world.sources=[{position: [12.0, -8.0], height: 12.0}]",
+        )  # fmt: skip
+    finally:
+        sim.server.stop()
+
+    # Assert: it took control once the vehicle was ready, with no intervention, and flew.
+    events = [json.loads(line) for line in (tmp_path / "flight.jsonl").read_text().splitlines()]
+    ready = next(e for e in events if e["event"] == "ready")
+    assert summary["exit_code"] == 0 and summary["reached_source"], summary
+    assert summary["interventions"] == {}
+    assert ready["wall_s"] >= 1.0  # 10 vehicle s at speedup 5, less the set-up time

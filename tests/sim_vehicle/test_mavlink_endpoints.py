@@ -287,3 +287,59 @@ def test_a_client_that_vanishes_and_comes_back_is_served_again(
     assert result == mav.MAV_RESULT_ACCEPTED
     assert server.now > before
     assert server.counters(0).clients <= 1
+
+
+def rate_of(client: Client, kind: str, vehicle_seconds: float) -> float:
+    """Messages per vehicle second of ``kind`` over the next ``vehicle_seconds``."""
+    first = client.wait(kind)
+    last = first
+    count = 0
+    while last.time_boot_ms - first.time_boot_ms < vehicle_seconds * 1000:
+        last = client.wait(kind)
+        count += 1
+    return count / ((last.time_boot_ms - first.time_boot_ms) / 1000)
+
+
+def test_each_endpoint_keeps_its_own_stream_rates(
+    mission: Any, running: list[MavlinkServer]
+) -> None:
+    # Prepare: one ArduPilot vehicle; a companion on its TCP server (channel 1) and a
+    # ground station on its UDP server (channel 3), as a real vehicle's serial ports.
+    tcp, udp = free_base(10, 1), free_base(1, 1)
+    running.append(serve(mission, "ardupilot", PortPlan(tcp, 10, None, udp), n=1))
+    companion = Client(f"tcp:127.0.0.1:{tcp}")
+    gcs = Client(f"udpout:127.0.0.1:{udp}")
+    try:
+        gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        gcs.wait("HEARTBEAT")
+
+        # Execute: 10 Hz of POSITION for the companion, 2 Hz for the ground station; then
+        # the ground station turns GLOBAL_POSITION_INT off with SET_MESSAGE_INTERVAL.
+        companion.mav.request_data_stream_send(1, 1, mav.MAV_DATA_STREAM_POSITION, 10, 1)
+        gcs.mav.request_data_stream_send(1, 1, mav.MAV_DATA_STREAM_POSITION, 2, 1)
+        fast = rate_of(companion, "GLOBAL_POSITION_INT", 3.0)
+        slow = rate_of(gcs, "GLOBAL_POSITION_INT", 3.0)
+        off = gcs.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 33, -1)
+        off_ms = running[0].now * 1000
+        still = rate_of(companion, "GLOBAL_POSITION_INT", 2.0)
+        gcs.mav.param_request_read_send(1, 1, b"MAV1_POSITION", -1)
+        mav1 = gcs.wait("PARAM_VALUE", lambda m: m.param_id == "MAV1_POSITION")
+        mav3 = running[0].autopilot(0).param("MAV3_POSITION")
+        seen_after = []
+        end = time.monotonic() + 2.0 / SPEEDUP  # two vehicle seconds
+        while (left := end - time.monotonic()) > 0:
+            msg = gcs.conn.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=left)
+            if msg is not None and msg.time_boot_ms > off_ms:
+                seen_after.append(msg)
+
+        # Assert: each channel at its own rate, the stream parameters per channel, and
+        # turning a message off on one channel leaves the other as it was.
+        assert fast == pytest.approx(10.0, rel=0.1)
+        assert slow == pytest.approx(2.0, rel=0.2)
+        assert off == mav.MAV_RESULT_ACCEPTED
+        assert still == pytest.approx(10.0, rel=0.1)
+        assert (mav1.param_value, mav3) == (10.0, 2.0)
+        assert seen_after == []
+    finally:
+        companion.close()
+        gcs.close()

@@ -9,6 +9,7 @@ refused until the reset. Truth is read from the server's world.
 from __future__ import annotations
 
 import math
+import time
 import os
 from collections.abc import Iterator
 from typing import Any
@@ -327,3 +328,80 @@ def test_sim_world_reset_follows_the_mission_map_schedule(mission: Any) -> None:
         server.world.reset()
         maps.append(server.world.map_number)
     assert maps == [0] * (period - 1) + [1] * period + [2]
+
+
+# ------------------------------------------------------- start-up, time sync, system time
+
+
+def test_startup_delays_hold_back_position_home_and_arming(
+    mission: Any, running: list[MavlinkServer]
+) -> None:
+    # Prepare: GPS fix after 2 s and a good position estimate after 4 s of vehicle time,
+    # at speedup 10: 0.4 s of wall time before the vehicle may arm.
+    base = free_base(10, 1)
+    server = MavlinkServer(
+        mission,
+        n_vehicles=1,
+        flavour="ardupilot",
+        speedup=SPEEDUP,
+        ports=PortPlan(base, 10, None, None),
+        gps_delay=2.0,
+        ekf_delay=4.0,
+    )
+    server.start()
+    running.append(server)
+    gcs = Client(f"tcp:127.0.0.1:{base}")
+    try:
+        gcs.wait("HEARTBEAT")
+        gcs.mav.request_data_stream_send(1, 1, mav.MAV_DATA_STREAM_ALL, 10, 1)
+
+        # Execute: watch the first 6 vehicle seconds, trying to arm early.
+        early_gps = gcs.wait("GPS_RAW_INT")
+        early_status = gcs.wait("SYS_STATUS")
+        assert gcs.command(1, mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
+        refused = gcs.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        why = gcs.wait("STATUSTEXT", lambda m: m.text.startswith("PreArm"))
+        home_early = gcs.command(1, mav.MAV_CMD_GET_HOME_POSITION)
+        fixed = gcs.wait("GPS_RAW_INT", lambda m: m.fix_type == mav.GPS_FIX_TYPE_3D_FIX)
+        home = gcs.wait("HOME_POSITION")  # announced first, then the streams
+        first_position = gcs.wait("GLOBAL_POSITION_INT")
+        healthy = gcs.wait("SYS_STATUS")
+        armed = gcs.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+        # Assert: no fix and no pre-arm health at first, arming refused with a reason, no
+        # home; the fix at 2 s; position and home only from 4 s; then it arms.
+        assert early_gps.fix_type == mav.GPS_FIX_TYPE_NO_FIX and early_gps.lat == 0
+        assert not early_status.onboard_control_sensors_health & 0x10000000
+        assert not early_status.onboard_control_sensors_health & 0x20  # GPS
+        assert refused == mav.MAV_RESULT_DENIED and why.text.startswith("PreArm: ")
+        assert home_early == mav.MAV_RESULT_FAILED
+        assert 2000 <= fixed.time_usec / 1000 < 3000
+        assert first_position.time_boot_ms >= 4000
+        assert home is not None
+        assert healthy.onboard_control_sensors_health & 0x10000020 == 0x10000020
+        assert armed == mav.MAV_RESULT_ACCEPTED
+    finally:
+        gcs.close()
+
+
+def test_timesync_is_answered_and_system_time_streams(
+    mission: Any, running: list[MavlinkServer]
+) -> None:
+    gcs = start(running, mission, n=1)
+    server = running[0]
+    try:
+        # Execute: a TIMESYNC request as MAVSDK sends it (tc1 = 0, ts1 = our clock in ns).
+        before = server.now
+        gcs.mav.timesync_send(0, 123_456_789)
+        reply = gcs.wait("TIMESYNC", lambda m: m.ts1 == 123_456_789)
+        after = server.now
+        own = gcs.wait("TIMESYNC", lambda m: m.tc1 == 0)  # ArduPilot asks too, every 10 s
+        system_time = gcs.wait("SYSTEM_TIME")  # EXTRA3, asked for by the data stream
+
+        # Assert: the vehicle's clock in ns, echoing ours; the UNIX time near now.
+        assert before * 1e9 - 1e6 <= reply.tc1 <= after * 1e9 + 1e6
+        assert own.ts1 > 0
+        assert abs(system_time.time_unix_usec / 1e6 - time.time()) < 60 + server.now
+        assert system_time.time_boot_ms == pytest.approx(server.now * 1000, abs=500)
+    finally:
+        gcs.close()
