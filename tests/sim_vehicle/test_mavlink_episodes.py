@@ -9,8 +9,8 @@ refused until the reset. Truth is read from the server's world.
 from __future__ import annotations
 
 import math
-import time
 import os
+import time
 from collections.abc import Iterator
 from typing import Any
 
