@@ -69,12 +69,15 @@ STREAMS_HZ = {
 }
 """Telemetry the companion asks for, and at what rate (vehicle Hz)."""
 
-_ARDUPILOT_DATA_STREAMS = (
+ARDUPILOT_DATA_STREAMS = (
     (MAV.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
     (MAV.MAV_DATA_STREAM_POSITION, 10),
     (MAV.MAV_DATA_STREAM_EXTRA1, 5),
     (MAV.MAV_DATA_STREAM_EXTRA3, 2),
 )
+"""ArduPilot stream rates (Hz) the companion asks with REQUEST_DATA_STREAM, on either link:
+SYS_STATUS, GLOBAL_POSITION_INT and LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE.
+ArduPilot applies them to the port (channel) the request came in on."""
 
 log = logging.getLogger("companion.link")
 
@@ -298,7 +301,7 @@ class MavlinkLink:
                 "command_long_send", self._sys(), 1, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 0, *params
             )
         if self.flavour == "ardupilot":
-            for stream, hz in _ARDUPILOT_DATA_STREAMS:
+            for stream, hz in ARDUPILOT_DATA_STREAMS:
                 self._send("request_data_stream_send", self._sys(), 1, stream, hz, 1)
 
     # -- the vehicle clock ------------------------------------------------------------

@@ -55,9 +55,10 @@ Modes: the control mode (OFFBOARD / GUIDED) is ``offboard.start()`` after a firs
 no setpoint stream runs during the takeoff); LOITER / AUTO.LOITER ``action.hold()``; RTL /
 AUTO.RTL ``action.return_to_launch()``; LAND / AUTO.LAND ``action.land()``. ``takeoff``:
 ``action.set_takeoff_altitude`` then ``action.takeoff()`` (for ArduPilot MAVSDK switches to
-GUIDED itself). ``request_streams``: ArduPilot's MAV1_* stream rates through the param
-plugin (its defaults are 0; MAVSDK does not ask); PX4's telemetry rates through
-``telemetry.set_rate_*``.
+GUIDED itself). ``request_streams``: ArduPilot's stream rates (its defaults are 0; MAVSDK
+does not ask) with REQUEST_DATA_STREAM through MavlinkDirect, which ArduPilot applies to
+the port it came in on (without MavlinkDirect: the MAV1_* parameters, right only on the
+first port); PX4's telemetry rates through ``telemetry.set_rate_*``.
 
 Identity: MAVSDK is configured as a ground station (its system 245, component 190), as in
 tests/sim_vehicle/test_mavlink_mavsdk.py; unlike ``MavlinkLink`` the companion does not
@@ -74,12 +75,13 @@ import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine
+from collections.abc import AsyncIterator, Callable, Coroutine, Mapping
 from typing import Any, TypeVar
 
 import numpy as np
 
 from companion.link import (
+    ARDUPILOT_DATA_STREAMS,
     ARDUPILOT_MODES,
     MAV,
     PX4_MODES,
@@ -99,8 +101,9 @@ log = logging.getLogger("companion.link_mavsdk")
 T = TypeVar("T")
 
 ARDUPILOT_STREAMS = {"MAV1_EXT_STAT": 2, "MAV1_POSITION": 10, "MAV1_EXTRA1": 5, "MAV1_EXTRA3": 2}
-"""ArduPilot stream rates (Hz) set through the param plugin: SYS_STATUS, GLOBAL_POSITION_INT
-and LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE."""
+"""``companion.link.ARDUPILOT_DATA_STREAMS``'s rates as MAV1_* parameters, through the
+param plugin, when there is no MavlinkDirect: right only when MAVSDK is on the
+autopilot's first MAVLink port."""
 
 PX4_RATES_HZ = {"position": 10.0, "velocity_ned": 10.0, "battery": 1.0, "landed_state": 2.0}
 """PX4 telemetry rates (Hz) set through ``telemetry.set_rate_*`` (failures are logged only)."""
@@ -153,6 +156,18 @@ _MAV_TYPE_OF_VEHICLE = {"MULTICOPTER": 2, "FIXED_WING": 1, "ROVER": 10, "SUBMARI
 """MAVSDK's Vehicle -> a MAV_TYPE, used only until the raw HEARTBEAT gives the real one."""
 
 _log_forwarding = False
+
+
+def _direct_message(name: str, target: int, fields: Mapping[str, float]) -> Any:
+    """A MavlinkDirect message to component 1 of system ``target``."""
+    from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+    return MavlinkMessage(
+        message_name=name,
+        target_system_id=target,
+        target_component_id=1,
+        fields_json=json.dumps(fields),
+    )
 
 
 def flight_mode_name(flavour: Flavour, flight_mode: str) -> str:
@@ -478,6 +493,16 @@ class MavsdkLink:
                 if math.isfinite(value) and value > 0:
                     self.setpoint_timeout_s = float(value)
         if self.flavour == "ardupilot":
+            direct, target = self._direct, self.target_system
+            if direct is not None and target is not None:
+                for stream, hz in ARDUPILOT_DATA_STREAMS:
+                    fields = {"target_system": target, "target_component": 1}
+                    fields |= {"req_stream_id": stream, "req_message_rate": hz, "start_stop": 1}
+                    self._call(
+                        f"REQUEST_DATA_STREAM {stream}",
+                        direct.send_message(_direct_message("REQUEST_DATA_STREAM", target, fields)),
+                    )
+                return
             for name, hz in ARDUPILOT_STREAMS.items():
                 self._call(f"set {name}", self._param.set_param_int(name, hz))
             return
@@ -712,17 +737,10 @@ class MavsdkLink:
         direct, target = self._direct, self.target_system
         if direct is None or target is None or self._closed:
             return
-        from mavsdk.plugins.mavlink_direct import MavlinkMessage
-
         fields: dict[str, float] = {"target_system": target, "target_component": 1}
         fields |= {"command": int(MAV.MAV_CMD_GET_HOME_POSITION), "confirmation": 0}
         fields |= {f"param{i}": 0.0 for i in range(1, 8)}
-        message = MavlinkMessage(
-            message_name="COMMAND_LONG",
-            target_system_id=target,
-            target_component_id=1,
-            fields_json=json.dumps(fields),
-        )
+        message = _direct_message("COMMAND_LONG", target, fields)
 
         async def send() -> None:
             try:

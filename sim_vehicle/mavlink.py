@@ -521,6 +521,10 @@ class MavlinkServer:
         self._next_payload = 0.0
         self._next_layout = 0.0
         self.late_ticks = 0
+        self._ticks = 0
+        self._reset_tick = -1
+        """The tick of the last world reset: at most one per tick, so that a flood of
+        resets cannot hold up the clock."""
         """Ticks the clock ran more than a quarter second of wall time late."""
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -727,6 +731,7 @@ class MavlinkServer:
 
     def _tick(self, dt: float) -> None:
         """One physics step: setpoints -> world -> autopilots -> telemetry on every link."""
+        self._ticks += 1
         if dt > 0:
             setpoints = np.stack([v.autopilot.velocity_setpoint_enu for v in self.vehicles])
             floor = np.array([v.autopilot.keeps_altitude_floor for v in self.vehicles])
@@ -799,6 +804,9 @@ class MavlinkServer:
         if scope != RESET_WORLD:
             autopilot.statustext("Reset: param 1 is 0 (world) or 1 (vehicle)")
             return mavlink.MAV_RESULT_DENIED
+        if self._reset_tick == self._ticks:
+            autopilot.statustext("Reset: one world reset per physics step")
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         new_map: MapState | None
         if map_choice in (None, MAP_SCHEDULE):
             new_map = None
@@ -813,6 +821,7 @@ class MavlinkServer:
         else:
             autopilot.statustext("Reset: param 2 is 0 (schedule), 1 (keep) or 2 (new map)")
             return mavlink.MAV_RESULT_DENIED
+        self._reset_tick = self._ticks
         homes = self.world.reset(new_map)
         for other in self.vehicles:
             other.autopilot.reset(homes[other.index])

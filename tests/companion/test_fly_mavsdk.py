@@ -59,9 +59,10 @@ class Sim:
         self._watching = threading.Event()
         self._watcher = threading.Thread(target=self._watch, daemon=True)
 
-    def link(self) -> MavsdkLink:
-        """Start the vehicle and a MavsdkLink to it, in the order each style needs."""
-        if self.flavour == "px4":  # MAVSDK listens first, as for PX4 SITL
+    def link(self, udp: bool = False) -> MavsdkLink:
+        """Start the vehicle and a MavsdkLink to it, in the order each style needs
+        (``udp``: over the vehicle's UDP endpoint to a listening client, either flavour)."""
+        if self.flavour == "px4" or udp:  # MAVSDK listens first, as for PX4 SITL
             link = MavsdkLink(f"udpin://127.0.0.1:{self.ports.udp_client(0)}", self.mission)
             self.server.start()
         else:  # the TCP server must be up before MAVSDK connects
@@ -172,6 +173,23 @@ def test_flies_to_the_source_on_gas_read_through_mavsdk_and_lands(sim: Sim) -> N
     assert summary["setpoint_rate_hz"] >= 5.0
     kinds = [e["event"] for e in agent.events]
     assert kinds.index("in_control") < kinds.index("arrived") < kinds.index("landed")
+
+
+def test_ardupilot_streams_start_on_whichever_port_mavsdk_is_on() -> None:
+    # ArduPilot keeps stream rates per port: on its UDP endpoint (the simulator's channel 2)
+    # the MAV1_* parameters would start nothing; REQUEST_DATA_STREAM on that port does.
+    sim = Sim("ardupilot")
+    link = sim.link(udp=True)
+    agent = make_agent(link, sim, options(sim, 60.0, "land"), None)
+    try:
+        summary = agent.run()
+    finally:
+        link.close()
+        sim.stop()
+
+    assert summary["reached_source"] and summary["landed"], summary
+    assert sim.autopilot.param("MAV2_POSITION") == 10  # that port's rate, set by the request
+    assert sim.autopilot.param("MAV1_POSITION") == 0
 
 
 FLAVOURS_FAST_PX4 = ["px4", pytest.param("ardupilot", marks=pytest.mark.slow)]

@@ -405,3 +405,27 @@ def test_timesync_is_answered_and_system_time_streams(
         assert system_time.time_boot_ms == pytest.approx(server.now * 1000, abs=500)
     finally:
         gcs.close()
+
+
+def test_a_burst_of_world_resets_gets_one_per_physics_step(
+    mission: Any, running: list[MavlinkServer]
+) -> None:
+    gcs = start(running, mission)
+    server = running[0]
+    try:
+        frames = [
+            gcs.mav.command_long_encode(1, 1, SIM_CMD_RESET, 0, 0, 2, seed, 0, 0, 0, 0).pack(
+                gcs.mav
+            )
+            for seed in (1, 2, 3)
+        ]
+        gcs.conn.write(b"".join(frames))  # one TCP write: handled within one tick
+
+        results = [gcs.wait("COMMAND_ACK").result for _ in frames]
+
+        rejected = mav.MAV_RESULT_TEMPORARILY_REJECTED
+        assert results == [mav.MAV_RESULT_ACCEPTED, rejected, rejected]
+        assert server.world.episode == 1
+        assert gcs.command(1, SIM_CMD_RESET, 0, 1) == mav.MAV_RESULT_ACCEPTED  # a tick later
+    finally:
+        gcs.close()

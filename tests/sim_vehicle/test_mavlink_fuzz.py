@@ -27,7 +27,7 @@ from test_mavlink_endpoints import SPEEDUP, Client, speed_over
 
 from missions import load_mission
 from sim_vehicle.autopilot import STREAMABLE, default_parameters
-from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
+from sim_vehicle.mavlink import SIM_CMD_RESET, MavlinkServer, PortPlan, free_base
 
 SEED = 20261213
 FUZZ_WALL = 1.0
@@ -51,6 +51,7 @@ KNOWN_COMMANDS = (
     mav.MAV_CMD_REQUEST_MESSAGE,
     mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
     mav.MAV_CMD_GET_HOME_POSITION,
+    SIM_CMD_RESET,
 )
 FLIGHT_CRITICAL = (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF)
 """Commands vehicle 1 is spared (vehicle 2 gets them)."""
