@@ -75,7 +75,11 @@ class StackedMLP(nn.Module):
         for _, x, dy in self.deferred or []:
             gram = torch.bmm(x, x.transpose(1, 2)) * torch.bmm(dy, dy.transpose(1, 2))
             sq += gram.sum(dim=(1, 2)) + dy.sum(dim=1).square().sum(dim=1)
-        return sq
+        # The Gram sum is >= 0 only in exact arithmetic: for a gradient near zero its
+        # rounding errors can leave it slightly negative, and the square root of that (the
+        # clip norm) was NaN, which made every weight of the model NaN (a wind_plume run
+        # failed so after 2,082 updates).
+        return sq.clamp_(min=0.0)
 
     @torch.no_grad()
     def write_grads(self, scale: torch.Tensor | None = None) -> None:

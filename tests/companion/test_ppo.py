@@ -90,6 +90,30 @@ def test_weights_round_trip_and_shape_errors():
         policy.set_weights(0, {k: v for k, v in w.items() if k != "actor.0.weight"})
 
 
+def test_the_clip_norm_of_a_vanishing_gradient_is_zero_not_nan():
+    # Inputs nearly alike and output gradients that cancel in pairs: the weight gradient
+    # X^T D is ~0 and the Gram sum behind deferred_sq_norms rounds below zero (in about
+    # half of such draws); its square root, the clip norm, was NaN, and a whole wind_plume
+    # run's critic went NaN with it.
+    torch.manual_seed(0)
+    policy = ActorCritic(1, 16, 27, (4,), (4,), seed=0)
+    net = policy.critic
+    net.deferred = []
+    rounded_below = 0
+    for _ in range(20):
+        net.deferred.clear()
+        x = torch.randn(1, 1, 16) * 10 + 1e-4 * torch.randn(1, 8, 16)
+        half = torch.randn(1, 4, 4)
+        dy = torch.cat([half, -half], dim=1) + 1e-7 * torch.randn(1, 8, 4)
+        net.deferred.append((0, x, dy))
+        gram = torch.bmm(x, x.transpose(1, 2)) * torch.bmm(dy, dy.transpose(1, 2))
+        rounded_below += int(gram.sum() + dy.sum(dim=1).square().sum() < 0)
+        sq = net.deferred_sq_norms()
+        assert sq.item() >= 0.0
+        assert torch.isfinite(sq.sqrt()).all()
+    assert rounded_below > 0  # the case this guards against did occur
+
+
 def test_deferred_gradients_equal_autograd_and_norms_are_exact():
     torch.manual_seed(0)
     policy = ActorCritic(3, 6, 27, (16, 8), (16,), seed=2)
