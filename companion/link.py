@@ -203,7 +203,76 @@ class VehicleLink(Protocol):
     def close(self) -> None: ...
 
 
-class MavlinkLink:
+class LinkState:
+    """The vehicle state a link's receiver keeps, under one lock, and what both links
+    hand out of it: the ``Telemetry`` snapshot, the position wait and the telemetry poll.
+
+    A link calls ``LinkState.__init__`` and fills the fields from whatever it receives
+    (pymavlink messages, MAVSDK plugin streams); ``_mode_name`` says how it names modes.
+    """
+
+    def __init__(self) -> None:
+        self._state_lock = threading.Lock()
+        self._position_cond = threading.Condition(self._state_lock)
+        self.decoder: PayloadDecoder | None = None
+        self._pos: np.ndarray | None = None
+        self._vel: np.ndarray | None = None
+        self._rel_alt: float | None = None
+        self._received = 0.0
+        self._boot_ms = 0
+        self._home = False
+        self._home_amsl: float | None = None
+        self._armed = False
+        self._custom_mode = 0
+        self._landed = 0
+        self._battery: int | None = None
+        self._heartbeat = 0.0
+        self._texts: list[str] = []
+
+    def _mode_name(self) -> str:
+        raise NotImplementedError
+
+    def telemetry(self) -> Telemetry:
+        dec = self.decoder
+        with self._state_lock:
+            return Telemetry(
+                received_wall=self._received,
+                time_boot_ms=self._boot_ms,
+                pos_enu=None if self._pos is None else self._pos.copy(),
+                vel_enu=None if self._vel is None else self._vel.copy(),
+                relative_alt=self._rel_alt,
+                home_set=self._home,
+                home_amsl=self._home_amsl,
+                armed=self._armed,
+                custom_mode=self._custom_mode,
+                mode=self._mode_name(),
+                landed_state=self._landed,
+                battery_remaining=self._battery,
+                heartbeat_wall=self._heartbeat,
+                gas=None if dec is None or dec.gas is None else np.array(dec.gas),
+                gas_time_usec=None if dec is None else dec.gas_time_usec,
+                nearest_offset=None
+                if dec is None or dec.nearest_offset is None
+                else np.array(dec.nearest_offset),
+                nearest_clearance=None if dec is None else dec.nearest_clearance,
+                neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
+                statustext=tuple(self._texts[-20:]),
+            )
+
+    def wait_position(self, after_ms: int, timeout: float) -> bool:
+        """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or
+        ``timeout`` wall seconds passed (False). Wakes the moment the position is taken."""
+        with self._position_cond:
+            return self._position_cond.wait_for(lambda: self._boot_ms >= after_ms, timeout)
+
+    def wait_until(
+        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
+    ) -> Telemetry:
+        """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
+        return wait_for_telemetry(self, what, predicate, vehicle_s)  # type: ignore[arg-type]
+
+
+class MavlinkLink(LinkState):
     """One pymavlink connection to one autopilot, with a receiver and a heartbeat thread."""
 
     def __init__(
@@ -242,27 +311,12 @@ class MavlinkLink:
                 )
             self._conn.setup_signing(key, sign_outgoing=True)
         self._send_lock = threading.Lock()
-        self._state_lock = threading.Lock()
-        self._position_cond = threading.Condition(self._state_lock)
+        LinkState.__init__(self)
         self._acks: dict[int, tuple[threading.Event, list[int]]] = {}
         self._stop = threading.Event()
         self.target_system = target_system
         self.flavour: Flavour | None = None
         self.mav_type: int | None = None
-        self.decoder: PayloadDecoder | None = None
-        self._pos: np.ndarray | None = None
-        self._vel: np.ndarray | None = None
-        self._rel_alt: float | None = None
-        self._received = 0.0
-        self._boot_ms = 0
-        self._home = False
-        self._home_amsl: float | None = None
-        self._armed = False
-        self._custom_mode = 0
-        self._landed = 0
-        self._battery: int | None = None
-        self._heartbeat = 0.0
-        self._texts: list[str] = []
         self._clock: list[tuple[float, int]] = []
         self.bad_frames = 0
         self.send_errors = 0
@@ -319,44 +373,8 @@ class MavlinkLink:
 
     # -- telemetry --------------------------------------------------------------------
 
-    def wait_position(self, after_ms: int, timeout: float) -> bool:
-        """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or
-        ``timeout`` wall seconds passed (False). Wakes the moment the message is parsed."""
-        with self._position_cond:
-            return self._position_cond.wait_for(lambda: self._boot_ms >= after_ms, timeout)
-
-    def telemetry(self) -> Telemetry:
-        dec = self.decoder
-        with self._state_lock:
-            return Telemetry(
-                received_wall=self._received,
-                time_boot_ms=self._boot_ms,
-                pos_enu=None if self._pos is None else self._pos.copy(),
-                vel_enu=None if self._vel is None else self._vel.copy(),
-                relative_alt=self._rel_alt,
-                home_set=self._home,
-                home_amsl=self._home_amsl,
-                armed=self._armed,
-                custom_mode=self._custom_mode,
-                mode=mode_name(self.flavour or "ardupilot", self._custom_mode),
-                landed_state=self._landed,
-                battery_remaining=self._battery,
-                heartbeat_wall=self._heartbeat,
-                gas=None if dec is None or dec.gas is None else np.array(dec.gas),
-                gas_time_usec=None if dec is None else dec.gas_time_usec,
-                nearest_offset=None
-                if dec is None or dec.nearest_offset is None
-                else np.array(dec.nearest_offset),
-                nearest_clearance=None if dec is None else dec.nearest_clearance,
-                neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
-                statustext=tuple(self._texts[-20:]),
-            )
-
-    def wait_until(
-        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
-    ) -> Telemetry:
-        """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
-        return wait_for_telemetry(self, what, predicate, vehicle_s)
+    def _mode_name(self) -> str:
+        return mode_name(self.flavour or "ardupilot", self._custom_mode)
 
     # -- commands ---------------------------------------------------------------------
 

@@ -87,9 +87,9 @@ from companion.link import (
     PX4_MODES,
     Flavour,
     LinkError,
+    LinkState,
     Telemetry,
     clock_rate,
-    wait_for_telemetry,
 )
 from missions import Mission
 from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
@@ -232,7 +232,7 @@ def _forward_mavsdk_logs() -> None:
     _log_forwarding = True
 
 
-class MavsdkLink:
+class MavsdkLink(LinkState):
     """One MAVSDK connection to one autopilot, driven from synchronous code.
 
     ``url``: a MAVSDK connection URL (``udpin://127.0.0.1:14540`` for PX4 SITL,
@@ -276,7 +276,6 @@ class MavsdkLink:
         self.flavour: Flavour | None = None
         self.mav_type: int | None = None
         self.target_system: int | None = None
-        self.decoder: PayloadDecoder | None = None
         self.health_all_ok = False
         self.send_errors = 0
         self.bad_frames = 0
@@ -287,27 +286,13 @@ class MavsdkLink:
         """How often the caller went quiet outside the control mode and the link replaced
         the offboard plugin to end MAVSDK's re-sending without a mode change."""
 
-        self._state_lock = threading.Lock()
-        self._position_cond = threading.Condition(self._state_lock)
+        LinkState.__init__(self)
         self._t0 = time.monotonic()
-        self._pos: np.ndarray | None = None
-        self._vel: np.ndarray | None = None
-        self._rel_alt: float | None = None
-        self._received = 0.0
-        self._boot_ms = 0
         self._raw_clock = False
         self._clock: list[tuple[float, int]] = []
-        self._home = False
-        self._home_amsl: float | None = None
-        self._armed = False
         self._mode = "UNKNOWN"
-        self._custom_mode = 0
         self._raw_custom_mode: int | None = None
-        self._landed = 0
-        self._battery: int | None = None
-        self._heartbeat = 0.0
         self._connected = False
-        self._texts: list[str] = []
 
         # Setpoints: the newest from the caller, handed to the sender task.
         self._setpoint: np.ndarray | None = None
@@ -647,44 +632,8 @@ class MavsdkLink:
 
     # -- telemetry --------------------------------------------------------------------
 
-    def telemetry(self) -> Telemetry:
-        dec = self.decoder
-        with self._state_lock:
-            return Telemetry(
-                received_wall=self._received,
-                time_boot_ms=self._boot_ms,
-                pos_enu=None if self._pos is None else self._pos.copy(),
-                vel_enu=None if self._vel is None else self._vel.copy(),
-                relative_alt=self._rel_alt,
-                home_set=self._home,
-                home_amsl=self._home_amsl,
-                armed=self._armed,
-                custom_mode=self._custom_mode,
-                mode=self._mode,
-                landed_state=self._landed,
-                battery_remaining=self._battery,
-                heartbeat_wall=self._heartbeat,
-                gas=None if dec is None or dec.gas is None else np.array(dec.gas),
-                gas_time_usec=None if dec is None else dec.gas_time_usec,
-                nearest_offset=None
-                if dec is None or dec.nearest_offset is None
-                else np.array(dec.nearest_offset),
-                nearest_clearance=None if dec is None else dec.nearest_clearance,
-                neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
-                statustext=tuple(self._texts[-20:]),
-            )
-
-    def wait_position(self, after_ms: int, timeout: float) -> bool:
-        """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or
-        ``timeout`` wall seconds passed (False)."""
-        with self._position_cond:
-            return self._position_cond.wait_for(lambda: self._boot_ms >= after_ms, timeout)
-
-    def wait_until(
-        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
-    ) -> Telemetry:
-        """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
-        return wait_for_telemetry(self, what, predicate, vehicle_s)
+    def _mode_name(self) -> str:
+        return self._mode
 
     # -- commands ---------------------------------------------------------------------
 
