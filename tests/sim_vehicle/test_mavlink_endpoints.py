@@ -11,7 +11,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -20,7 +20,6 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: talk MAVL
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from missions import load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
 SPEEDUP = 10.0
@@ -28,23 +27,10 @@ WAIT = 5.0
 """Wall seconds any single expectation may take."""
 
 
-@pytest.fixture()
-def mission() -> Any:
-    return load_mission("quick")
-
-
 def serve(mission: Any, flavour: str, ports: PortPlan, n: int = 2) -> MavlinkServer:
     server = MavlinkServer(mission, n_vehicles=n, flavour=flavour, speedup=SPEEDUP, ports=ports)  # type: ignore[arg-type]
     server.start()
     return server
-
-
-@pytest.fixture()
-def running() -> Iterator[list[MavlinkServer]]:
-    servers: list[MavlinkServer] = []
-    yield servers
-    for server in servers:
-        server.stop()
 
 
 class Client:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -22,24 +21,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mav
 from test_mavlink_endpoints import Client
 
-from missions import load_mission
 from sim_vehicle.mavlink import SIM_CMD_RESET, MavlinkServer, PortPlan, free_base
 
 SPEEDUP = 10.0
 ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
-
-
-@pytest.fixture()
-def mission() -> Any:
-    return load_mission("quick")
-
-
-@pytest.fixture()
-def running() -> Iterator[list[MavlinkServer]]:
-    servers: list[MavlinkServer] = []
-    yield servers
-    for server in servers:
-        server.stop()
 
 
 def start(running: list[MavlinkServer], mission: Any, n: int = 2, seed: int = 0) -> Client:
@@ -80,6 +65,12 @@ def fly_to(gcs: Client, home: np.ndarray, target_enu: np.ndarray) -> None:
     gcs.mav.set_position_target_local_ned_send(
         0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0xDF8, north, east, down, 0, 0, 0, 0, 0, 0, 0, 0
     )
+
+
+def nearest_tower(server: MavlinkServer) -> np.ndarray:
+    """(east, north) of the tower nearest vehicle 1's home."""
+    centres = server.world.swarm.map.towers.centres
+    return centres[np.linalg.norm(centres - server.world.homes[0, :2], axis=1).argmin()]
 
 
 def home_enu(msg: Any, server: MavlinkServer) -> np.ndarray:
@@ -214,9 +205,7 @@ def test_hitting_a_tower_crashes_until_the_vehicle_is_reset(
     server = running[0]
     try:
         take_off(gcs)
-        home = server.world.homes[0]
-        centres = server.world.swarm.map.towers.centres
-        tower = centres[np.linalg.norm(centres - home[:2], axis=1).argmin()]
+        home, tower = server.world.homes[0], nearest_tower(server)
 
         # Execute: fly into the tower's axis at the current height.
         fly_to(gcs, home, np.array([tower[0], tower[1], server.world.state.positions[0, 2]]))
@@ -282,9 +271,7 @@ def test_without_end_on_collision_a_contact_is_a_warning_and_it_flies_on(
     server = running[0]
     try:
         take_off(gcs)
-        home = server.world.homes[0]
-        centres = server.world.swarm.map.towers.centres
-        tower = centres[np.linalg.norm(centres - home[:2], axis=1).argmin()]
+        home, tower = server.world.homes[0], nearest_tower(server)
         fly_to(gcs, home, np.array([tower[0], tower[1], server.world.state.positions[0, 2]]))
 
         warning = gcs.wait("STATUSTEXT", lambda m: m.text.startswith("Collision"))
@@ -426,6 +413,7 @@ def test_a_burst_of_world_resets_gets_one_per_physics_step(
         rejected = mav.MAV_RESULT_TEMPORARILY_REJECTED
         assert results == [mav.MAV_RESULT_ACCEPTED, rejected, rejected]
         assert server.world.episode == 1
-        assert gcs.command(1, SIM_CMD_RESET, 0, 1) == mav.MAV_RESULT_ACCEPTED  # a tick later
+        gcs.wait("GLOBAL_POSITION_INT")  # sent by a later tick than the ACKs
+        assert gcs.command(1, SIM_CMD_RESET, 0, 1) == mav.MAV_RESULT_ACCEPTED
     finally:
         gcs.close()
