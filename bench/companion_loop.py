@@ -11,20 +11,30 @@ side by side in one run:
 - ``ppo-busy``: no learning, but a thread runs PPO updates back to back on a synthetic
   batch for the whole flight (the worst case for the control loop).
 
+Last, ``host``: how late a bare ``time.sleep(0.01)`` loop wakes with nothing else running,
+the floor the host puts under every jitter figure above.
+
 Decision latency: from the arrival of the position a decision used to its setpoint leaving
 (wall ms). Jitter: |interval - target| between streamed setpoints (wall ms, p99). The
 arrival test is switched off (arrival_concentration huge) so that every flight lasts the
-whole time. Both threads share the GIL with the simulator in the same process, so this is
-an upper bound for a companion whose autopilot is another machine.
+whole time.
 
-    python bench/companion_loop.py [--seconds 60] [--speedup 5] [--json]
+``--sim thread`` (the default) runs the simulator on a thread of this process, sharing the
+GIL with the companion's threads: an upper bound for a companion whose autopilot is another
+machine. ``--sim process`` runs it as its own ``sim-vehicle`` process, as a SITL or a real
+flight controller would be; ``--sim thread,process`` flies both, side by side.
+
+    python bench/companion_loop.py [--seconds 60] [--speedup 5] [--sim thread,process] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +83,42 @@ def _busy_ppo(mission: Mission, obs_dim: int, stop: threading.Event, counts: lis
         counts[0] += 1
 
 
-def fly(kind: str, seconds: float, speedup: float) -> dict[str, Any]:
+def host_jitter(seconds: float, period_s: float = 0.01) -> dict[str, float]:
+    """How late a bare ``time.sleep(period_s)`` loop wakes on this host, nothing else
+    running: the floor under any setpoint jitter measured here (ms)."""
+    late = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        t = time.monotonic()
+        time.sleep(period_s)
+        late.append((time.monotonic() - t - period_s) * 1000.0)
+    a = np.array(late)
+    return {
+        "wakeups": int(a.size),
+        "oversleep_ms_p50": float(np.percentile(a, 50)),
+        "oversleep_ms_p99": float(np.percentile(a, 99)),
+        "oversleep_ms_max": float(a.max()),
+        "over_50ms": int((a > 50).sum()),
+    }
+
+
+def _sim_process(base: int, speedup: float) -> subprocess.Popen[str]:
+    """``sim-vehicle`` in its own process, the vehicle of ``fly``'s thread server."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_vehicle", "--mission", "quick", "-n", "1", "--flavour",
+         "px4", "--speedup", str(speedup), "--base-port", "off", "--udp-port", str(base),
+         "--udp-server-port", "off", "--seed", "3"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    if not proc.stdout.readline().startswith("sim-vehicle:"):  # printed once serving
+        proc.kill()
+        raise RuntimeError("sim-vehicle did not start")
+    return proc
+
+
+def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[str, Any]:
     mission = load_mission(
         "quick",
         {
@@ -83,15 +128,20 @@ def fly(kind: str, seconds: float, speedup: float) -> dict[str, Any]:
         },
     )
     base = free_base(1, 1)
-    server = MavlinkServer(
-        mission,
-        n_vehicles=1,
-        flavour="px4",
-        speedup=speedup,
-        ports=PortPlan(tcp_base=None, udp_client_base=base, udp_server_base=None),
-        seed=3,
-    )
-    server.start()
+    server: MavlinkServer | None = None
+    proc: subprocess.Popen[str] | None = None
+    if sim == "process":
+        proc = _sim_process(base, speedup)
+    else:
+        server = MavlinkServer(
+            mission,
+            n_vehicles=1,
+            flavour="px4",
+            speedup=speedup,
+            ports=PortPlan(tcp_base=None, udp_client_base=base, udp_server_base=None),
+            seed=3,
+        )
+        server.start()
     policy = _policy(mission)
     learner = OnboardLearner(policy, mission) if kind == "learn" else None
     stop, counts = threading.Event(), [0]
@@ -117,7 +167,11 @@ def fly(kind: str, seconds: float, speedup: float) -> dict[str, Any]:
         if learner is not None:
             learner.close()
         link.close()
-        server.stop()
+        if server is not None:
+            server.stop()
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
     gaps = np.diff(sent) * speedup  # vehicle seconds between setpoints
     lat = np.array(agent._decision_lag_ms)
     return {
@@ -136,24 +190,47 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=60.0, help="vehicle seconds per flight")
     p.add_argument("--speedup", type=float, default=5.0)
+    p.add_argument(
+        "--sim", default="thread", help="where the simulator runs: thread, process or both"
+    )
+    p.add_argument(
+        "--host-seconds", type=float, default=20.0, help="wall seconds of the bare sleep loop"
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    sims = args.sim.split(",")
+    if not set(sims) <= {"thread", "process"}:
+        p.error(f"--sim: expected thread, process or thread,process, got {args.sim}")
     torch.set_num_threads(1)
-    report = {kind: fly(kind, args.seconds, args.speedup) for kind in ("fly", "learn", "ppo-busy")}
-    report["settings"] = {"seconds": args.seconds, "speedup": args.speedup}  # type: ignore[assignment]
+    runs = [(sim, kind) for sim in sims for kind in ("fly", "learn", "ppo-busy")]
+    report: dict[str, Any] = {
+        f"{kind}" if sims == ["thread"] else f"{kind}@{sim}": fly(
+            kind, args.seconds, args.speedup, sim
+        )
+        for sim, kind in runs
+    }
+    report["settings"] = {"seconds": args.seconds, "speedup": args.speedup, "sim": sims}
+    report["host"] = host_jitter(args.host_seconds)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"{'run':<9} {'decisions':>9} {'lat p50 ms':>10} {'lat p99 ms':>10} {'rate Hz':>8} "
+    print(f"{'run':<16} {'decisions':>9} {'lat p50 ms':>10} {'lat p99 ms':>10} {'rate Hz':>8} "
           f"{'jitter p99 ms':>13} {'max gap s':>9} {'PPO updates':>11}")  # fmt: skip
-    for kind in ("fly", "learn", "ppo-busy"):
-        r = report[kind]
+    for name, r in report.items():
+        if name in ("settings", "host"):
+            continue
         print(
-            f"{kind:<9} {r['decisions']:>9} {r['decision_latency_ms_p50']:>10.2f} "
+            f"{name:<16} {r['decisions']:>9} {r['decision_latency_ms_p50']:>10.2f} "
             f"{r['decision_latency_ms_p99']:>10.2f} {r['setpoint_rate_hz']:>8.2f} "
             f"{r['setpoint_jitter_ms_p99']:>13.2f} {r['max_setpoint_gap_vehicle_s']:>9.3f} "
             f"{r['ppo_updates']:>11}"
         )
+    h = report["host"]
+    print(
+        f"host: a bare 10 ms sleep loop ({h['wakeups']} wakeups) oversleeps p50 "
+        f"{h['oversleep_ms_p50']:.2f} ms, p99 {h['oversleep_ms_p99']:.2f} ms, max "
+        f"{h['oversleep_ms_max']:.1f} ms, {h['over_50ms']} times over 50 ms"
+    )
     return 0
 
 
