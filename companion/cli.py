@@ -458,6 +458,12 @@ def _add_experiment(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         default=None,
         help="average score to reach (default: 0.8 of an episode's most)",
     )
+    x.add_argument(
+        "--reevaluate",
+        action="store_true",
+        help="fly the unseen-map evaluation (baselines) of complete runs again from their "
+        "saved models, without retraining",
+    )
     _add_set(x)
     x.add_argument("--no-progress", action="store_true")
     x.set_defaults(func=_cmd_experiment)
@@ -479,6 +485,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         threshold=args.threshold,
         progress=not args.no_progress,
+        reevaluate=args.reevaluate,
     )
     result = run_experiments(args.names, opts)
     return 1 if result.failed else 0

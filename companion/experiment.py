@@ -46,6 +46,7 @@ from companion.plots import (
     read_episodes,
 )
 from companion.train import CSV_FIELDS, Mode, make_policy, train
+from companion.weights import load_checkpoint
 from missions import Mission, load_mission
 
 Backend = Literal["local", "ray"]
@@ -199,6 +200,9 @@ class SweepOptions:
     eval_episodes: int = 50
     threshold: float | None = None
     progress: bool = True
+    reevaluate: bool = False
+    """Fly the unseen-map evaluation of complete runs again with their saved models (after
+    a change to the evaluation or the safety rules), without retraining."""
 
 
 def default_workers() -> int:
@@ -240,7 +244,13 @@ def run_experiments(
         f"{'on' if opts.safety else 'off'}, base mission {opts.mission}"
     )
     t0 = time.perf_counter()
+    done_before = {s.key for s in all_specs if _complete(s)}
     execute_all(all_specs, opts)
+    if opts.reevaluate:
+        again = {s.key: s for s in all_specs if s.setting.evaluate and s.key in done_before}
+        for spec in again.values():
+            reevaluate(spec)
+        log(f"re-evaluated {len(again)} run(s) with their saved models")
     outputs = [write_outputs(name, specs[name], opts) for name in chosen]
     log(f"done in {time.perf_counter() - t0:.0f} s")
     for name, folder in zip(chosen, outputs, strict=True):
@@ -473,6 +483,21 @@ def _execute(spec: RunSpec) -> dict[str, Any]:
         record["evaluation"] = _evaluate_run(spec, result.policy.obs_dim, result.global_weights)
         record["eval_wall_time_s"] = round(time.perf_counter() - t0, 2)
     _write_json(folder / "run.json", record)
+    return record
+
+
+def reevaluate(spec: RunSpec) -> dict[str, Any]:
+    """Evaluate a complete run again from its saved model; its record is rewritten."""
+    record = read_record(spec.path)
+    if record is None or record.get("key") != spec.key:
+        raise ValueError(f"{spec.folder}: not a complete run, nothing to re-evaluate")
+    torch.set_num_threads(1)
+    weights, meta = load_checkpoint(spec.path / "model.safetensors")
+    t0 = time.perf_counter()
+    record["evaluation"] = _evaluate_run(spec, int(meta["obs_dim"]), weights)
+    record["eval_wall_time_s"] = round(time.perf_counter() - t0, 2)
+    record["reevaluated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    _write_json(spec.path / "run.json", record)
     return record
 
 

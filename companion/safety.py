@@ -9,7 +9,10 @@ Both are mission settings, off by default (the paper has neither):
   ``uav_radius + obstacle_margin`` (horizontally) of the nearest ranged object's surface
   point is replaced.
 
-A replaced move becomes the safe move best aligned with it, or stay when no move is safe.
+A replaced move becomes the safe move best aligned with it. When no safe move goes any way
+toward it (an obstacle head-on), a safe move at right angles to it, to the left first, so
+that the UAV slides along the obstacle instead of waiting in front of it; stay only when no
+such move is safe.
 """
 
 from __future__ import annotations
@@ -117,4 +120,24 @@ def _replace_unsafe(actions: np.ndarray, unsafe: np.ndarray) -> np.ndarray:
     score = np.where(unsafe, -np.inf, alignment[actions])
     score[:, STAY] = 0.0
     replacement = np.argmax(score, axis=1)
+    # Blocked head-on: no safe move goes any way toward the wanted one, the best left are at
+    # right angles to it, tied with stay at 0, and stay (index 0) won the tie. With the same
+    # readings the next step (no sensor noise) the UAV then waited in front of the tower
+    # for good: every UAV that failed on unseen maps at noise 0 did. It slides instead:
+    # the safe right-angle move to the left of the wanted one, else another horizontal
+    # one, else a vertical one; stay only when none is safe.
+    stuck = chosen_unsafe & (score.max(axis=1) <= _TIE)
+    if stuck.any():
+        wanted = DIRECTIONS[actions[stuck]]  # (m, 3)
+        horizontal = np.linalg.norm(DIRECTIONS[:, :2], axis=1)  # (27,)
+        turn = wanted[:, :1] * DIRECTIONS[None, :, 1] - wanted[:, 1:2] * DIRECTIONS[None, :, 0]
+        at_right_angles = np.abs(score[stuck]) <= _TIE
+        at_right_angles[:, STAY] = False
+        preference = np.where(at_right_angles, 1.0 + horizontal + 0.5 * (turn > _TIE), 0.0)
+        best = np.argmax(preference, axis=1)
+        replacement[stuck] = np.where(preference.max(axis=1) > 0.0, best, STAY)
     return np.where(chosen_unsafe, replacement, actions)
+
+
+_TIE = 1e-9
+"""Alignments within this of each other are a tie (distinct ones differ by > 0.05)."""

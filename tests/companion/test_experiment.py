@@ -169,3 +169,29 @@ def test_a_failing_run_does_not_stop_the_sweep(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(experiment, "train", real_train)
     assert main(args) == 0  # tried again on restart
     assert [r["setting"] for r in rows(folder / "summary.csv")] == ["frl", "central", "independent"]
+
+
+def test_reevaluate_flies_the_evaluation_again_from_the_saved_models(sweep, capsys):
+    # Prepare: spoil one run's recorded evaluation, as a stale rule would have left it.
+    import json
+
+    record_path = sweep / "baselines" / "runs" / "isotropic-s0" / "run.json"
+    record = json.loads(record_path.read_text())
+    true_rates = [e["success_rate"] for e in record["evaluation"]]
+    for e in record["evaluation"]:
+        e["success_rate"] = 0.123
+    record_path.write_text(json.dumps(record))
+    model = record_path.parent / "model.safetensors"
+    model_mtime = model.stat().st_mtime_ns
+
+    # Execute: the same sweep again with --reevaluate.
+    args = ["experiment", "baselines", "--out", str(sweep), "--workers", "1", *TINY]
+    assert main([*args, "--reevaluate"]) == 0
+
+    # Assert: the evaluation is flown again (the same seeds give the same rates), the
+    # model is not retrained, and the outputs are rewritten from the new records.
+    again = json.loads(record_path.read_text())
+    assert [e["success_rate"] for e in again["evaluation"]] == true_rates
+    assert "reevaluated" in again and model.stat().st_mtime_ns == model_mtime
+    assert "re-evaluated 2 run(s)" in capsys.readouterr().out
+    assert "0.123" not in (sweep / "baselines" / "evaluation.csv").read_text()

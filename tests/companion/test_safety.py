@@ -69,3 +69,32 @@ def test_predicted_paths_follow_the_point_mass():
     predicted = predicted_paths(before.velocities, 2.0, 1.0, mission.safety.max_accel)
     moved = after.positions[0] - before.positions[0]
     np.testing.assert_allclose(predicted[0, EAST, -1, :2], moved[:2], atol=0.15)
+
+
+def test_a_tower_head_on_is_flown_around_not_waited_in_front_of():
+    # A UAV that wants to go east, straight through a tower, with no noise to break the tie:
+    # every move with any east in it is blocked near the tower, and stay used to win the
+    # tie with the moves at right angles, so the UAV waited there for good (every failure
+    # of gradient following on unseen maps at noise 0). Fly the rule step by step with a
+    # point mass that follows each move exactly.
+    speed, horizon, accel, keep_clear = 2.0, 0.5, 100.0, 1.5
+    centre, radius = np.array([10.0, 0.0]), 1.0
+    pos = np.array([0.0, 0.0, 10.0])
+    vel = np.zeros(3)
+    closest = np.inf
+    for step in range(60):
+        to_axis = centre - pos[:2]
+        clearance = float(np.linalg.norm(to_axis)) - radius
+        closest = min(closest, clearance)
+        offset = np.array([[*(to_axis * clearance / np.linalg.norm(to_axis)), 0.0]])
+        action = obstacle_filter(
+            np.array([EAST]), vel[None], offset, np.array([clearance]), speed, horizon, accel,
+            keep_clear,
+        )[0]  # fmt: skip
+        if step > 0 and pos[0] > centre[0] + radius + 1.0:
+            break
+        assert action != STAY, f"stopped at {pos} (step {step})"
+        vel = DIRECTIONS[action] * speed
+        pos = pos + vel * horizon
+    assert pos[0] > centre[0] + radius + 1.0, f"never got past the tower: {pos}"
+    assert closest >= keep_clear - 0.35  # it slid along, it did not cut through
