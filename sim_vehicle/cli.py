@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from missions import MissionError, load_mission
-from sim_vehicle.mavlink import MavlinkServer, PortPlan
+from sim_vehicle.mavlink import SIM_CMD_RESET, MavlinkServer, PortPlan
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -64,6 +64,11 @@ async def _serve(server: MavlinkServer, duration: float | None) -> None:
             flush=True,
         )
         print(server.ports.describe(n), flush=True)
+        print(
+            f"episodes: COMMAND_LONG {SIM_CMD_RESET} (SIM_CMD_RESET) to any vehicle resets "
+            "the world or the vehicle (docs/sim_vehicle.md, Episodes)",
+            flush=True,
+        )
 
     serving = asyncio.create_task(server.serve(ready))
     if duration is None:

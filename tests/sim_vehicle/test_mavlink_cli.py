@@ -39,6 +39,7 @@ def test_module_prints_the_port_plan_and_serves_a_real_client() -> None:
         assert proc.stdout is not None
         banner = proc.stdout.readline()
         plan = proc.stdout.readline()
+        episodes = proc.stdout.readline()
         conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255)
         heartbeat = conn.wait_heartbeat(timeout=5)
         conn.close()
@@ -48,6 +49,7 @@ def test_module_prints_the_port_plan_and_serves_a_real_client() -> None:
 
     assert "1 ardupilot vehicle(s) of mission 'quick'" in banner
     assert f"vehicle 0 (sysid 1):  tcp server 127.0.0.1:{port}" in plan
+    assert episodes.startswith("episodes: COMMAND_LONG 31010 (SIM_CMD_RESET)")
     assert heartbeat is not None and heartbeat.autopilot == 3
 
 
