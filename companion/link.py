@@ -229,8 +229,19 @@ class LinkState:
         self._heartbeat = 0.0
         self._texts: list[str] = []
 
+    flavour: Flavour | None
+    """ardupilot or px4 once the autopilot's HEARTBEAT is seen (set by the link)."""
+
     def _mode_name(self) -> str:
         raise NotImplementedError
+
+    @property
+    def control_mode(self) -> str:
+        """The mode in which the autopilot flies the companion's setpoints."""
+        return "OFFBOARD" if self.flavour == "px4" else "GUIDED"
+
+    def in_control_mode(self, tel: Telemetry) -> bool:
+        return tel.mode == self.control_mode
 
     def telemetry(self) -> Telemetry:
         dec = self.decoder
@@ -437,14 +448,6 @@ class MavlinkLink(LinkState):
 
     def return_to_launch(self) -> None:
         self.command(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH)
-
-    @property
-    def control_mode(self) -> str:
-        """The mode in which the autopilot flies the companion's setpoints."""
-        return "OFFBOARD" if self.flavour == "px4" else "GUIDED"
-
-    def in_control_mode(self, tel: Telemetry) -> bool:
-        return tel.mode == self.control_mode
 
     def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
         """One velocity setpoint, LOCAL_NED frame, velocity-only type_mask."""

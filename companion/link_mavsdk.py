@@ -88,7 +88,6 @@ from companion.link import (
     Flavour,
     LinkError,
     LinkState,
-    Telemetry,
     clock_rate,
 )
 from missions import Mission
@@ -754,14 +753,6 @@ class MavsdkLink(LinkState):
 
     def return_to_launch(self) -> None:
         self.set_mode("RTL")
-
-    @property
-    def control_mode(self) -> str:
-        """The mode in which the autopilot flies the companion's setpoints."""
-        return "OFFBOARD" if self.flavour == "px4" else "GUIDED"
-
-    def in_control_mode(self, tel: Telemetry) -> bool:
-        return tel.mode == self.control_mode
 
     def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
         """The newest velocity setpoint (ENU m/s), for the sender task; never blocks or
