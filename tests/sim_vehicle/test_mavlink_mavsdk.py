@@ -265,7 +265,10 @@ def check_cruise(flight: Flight, velocity_ne: tuple[float, float]) -> None:
     n, e, d = ned_between(flight.cruise_start, flight.cruise_end)
     along = (n * vn + e * ve) / speed
     across = (e * vn - n * ve) / speed
-    assert along == pytest.approx(speed * flight.cruise_seconds, abs=0.5)
+    # The two positions are MAVSDK's latest at two instants of the server's clock: each may
+    # be a stream period (0.1 s) old, and at speedup 5 a host stall of 50 ms wall (this VM
+    # has them, up to 0.1 s) is another 0.25 vehicle s. Hence 10%, or 0.5 m when shorter.
+    assert along == pytest.approx(speed * flight.cruise_seconds, rel=0.1, abs=0.5)
     assert abs(across) < 0.2 and abs(d) < 0.2
     v = flight.cruise_velocity
     assert v.north_m_s == pytest.approx(vn, abs=0.1)
