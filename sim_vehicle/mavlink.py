@@ -793,7 +793,10 @@ class MavlinkServer:
                 autopilot.statustext("Reset: a vehicle reset keeps the map (param 2 = 0)")
                 return mavlink.MAV_RESULT_DENIED
             east, north = params[4], params[5]
-            where = None if math.isnan(east) and math.isnan(north) else (east, north)
+            if math.isnan(east) != math.isnan(north):
+                autopilot.statustext("Reset: params 5, 6 are both a point or both NaN")
+                return mavlink.MAV_RESULT_DENIED
+            where = None if math.isnan(east) else (east, north)
             try:
                 home = self.world.place(vehicle.index, where)
             except ValueError as exc:

@@ -39,8 +39,15 @@ class Sim:
     """One simulated vehicle with a PX4-style UDP link, a TCP server and a UDP server."""
 
     def __init__(
-        self, flavour: str, seed: int = 3, mission: Mission | None = None, speedup: float = SPEEDUP
+        self,
+        flavour: str,
+        seed: int = 3,
+        mission: Mission | None = None,
+        speedup: float = SPEEDUP,
+        **server_args: Any,
     ) -> None:
+        """``server_args``: more ``MavlinkServer`` arguments (payload rate, signing key,
+        start-up delays)."""
         self.mission = mission or load_mission("quick", RULES)
         base = free_base(1, 3)
         self.ports = PortPlan(
@@ -53,6 +60,7 @@ class Sim:
             speedup=speedup,
             ports=self.ports,
             seed=seed,
+            **server_args,
         )
         self.server.start()
         self.flavour = flavour
@@ -332,12 +340,7 @@ def test_learns_on_board_and_federates_with_a_real_server(tmp_path: Path) -> Non
 def test_virtual_gas_flies_a_vehicle_that_has_no_gas_sensor(tmp_path: Path) -> None:
     fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
     mission = load_mission("quick", fixed)
-    sim = Sim("ardupilot", mission=mission)
-    sim.server.stop()  # restart it without a payload: no GAS message on the wire
-    sim.server = MavlinkServer(
-        mission, n_vehicles=1, flavour="ardupilot", speedup=SPEEDUP, ports=sim.ports, payload_rate=0
-    )
-    sim.server.start()
+    sim = Sim("ardupilot", mission=mission, payload_rate=0)  # no GAS message on the wire
     try:
         summary = fly(
             sim, tmp_path, "--policy", "gradient", "--gas", "virtual",
@@ -355,13 +358,7 @@ def test_virtual_gas_flies_a_vehicle_that_has_no_gas_sensor(tmp_path: Path) -> N
 @pytest.mark.parametrize("key", ["right", "wrong", "none"])
 def test_message_signing_lets_only_the_right_key_fly(tmp_path: Path, key: str) -> None:
     secret = bytes(range(32))
-    sim = Sim("ardupilot")
-    sim.server.stop()
-    sim.server = MavlinkServer(
-        sim.mission, n_vehicles=1, flavour="ardupilot", speedup=SPEEDUP, ports=sim.ports,
-        seed=3, signing_key=secret,
-    )  # fmt: skip
-    sim.server.start()
+    sim = Sim("ardupilot", signing_key=secret)
     args: list[str] = ["--policy", "gradient", "--ready-timeout", "5"]
     if key != "none":
         key_file = tmp_path / "key"
@@ -425,13 +422,7 @@ def test_waits_for_a_gps_fix_and_position_estimate_before_taking_control(tmp_pat
     # estimate (no position, no home, arming refused) for 10 vehicle seconds (2 s wall).
     fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
     mission = load_mission("quick", fixed)
-    sim = Sim("ardupilot", mission=mission)
-    sim.server.stop()
-    sim.server = MavlinkServer(
-        mission, n_vehicles=1, flavour="ardupilot", speedup=SPEEDUP, ports=sim.ports,
-        gps_delay=4.0, ekf_delay=10.0,
-    )  # fmt: skip
-    sim.server.start()
+    sim = Sim("ardupilot", mission=mission, gps_delay=4.0, ekf_delay=10.0)
     try:
         assert sim.server.now < 10.0  # the companion starts before the estimate is good
         summary = fly(

@@ -165,6 +165,7 @@ def test_bad_reset_parameters_are_denied_with_a_reason(
             ((0, 2, 1.5), "map seed"),
             ((1, 2), "keeps the map"),
             ((1, 0, 0, 0, outside, 0.0), "outside the area"),
+            ((1, 0, 0, 0, 3.0, math.nan), "both NaN"),
         ]
         for params, reason in cases:
             assert gcs.command(1, SIM_CMD_RESET, *params) == mav.MAV_RESULT_DENIED, params
