@@ -33,6 +33,13 @@ from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 CHECKPOINT = Path(__file__).parent.parent / "data" / "quick_frl_rules.safetensors"
 SPEEDUP = 5.0
 RULES = {"safety.separation_rule": True, "safety.obstacle_rule": True}
+SOURCE_ENU = (12.0, -8.0, 12.0)
+"""A source at a known place (east, north, height above the terrain)."""
+FIXED_SOURCE = {"world.sources": [{"position": list(SOURCE_ENU[:2]), "height": SOURCE_ENU[2]}]}
+FIXED_SOURCE_SET = (
+    f"world.sources=[{{position: [{SOURCE_ENU[0]}, {SOURCE_ENU[1]}], height: {SOURCE_ENU[2]}}}]"
+)
+"""``FIXED_SOURCE`` as the companion's ``--set``."""
 
 
 class Sim:
@@ -338,20 +345,19 @@ def test_learns_on_board_and_federates_with_a_real_server(tmp_path: Path) -> Non
 
 
 def test_virtual_gas_flies_a_vehicle_that_has_no_gas_sensor(tmp_path: Path) -> None:
-    fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
-    mission = load_mission("quick", fixed)
+    mission = load_mission("quick", {**RULES, **FIXED_SOURCE})
     sim = Sim("ardupilot", mission=mission, payload_rate=0)  # no GAS message on the wire
     try:
         summary = fly(
             sim, tmp_path, "--policy", "gradient", "--gas", "virtual",
-            "--set", "world.sources=[{position: [12.0, -8.0], height: 12.0}]",
+            "--set", FIXED_SOURCE_SET,
         )  # fmt: skip
     finally:
         sim.server.stop()
 
     assert summary["reached_source"], summary
     arrived = np.array(summary["arrived_position_enu"])
-    virtual_source = np.array([12.0, -8.0, 12.0])
+    virtual_source = np.array(SOURCE_ENU)
     assert np.linalg.norm(arrived - virtual_source) <= mission.episode.success_threshold
 
 
@@ -420,14 +426,13 @@ def test_a_polygon_area_is_fenced_by_its_edges_not_its_box(heading: tuple[float,
 def test_waits_for_a_gps_fix_and_position_estimate_before_taking_control(tmp_path: Path) -> None:
     # Prepare: a vehicle that boots as a SITL does, with no fix for 4 and no position
     # estimate (no position, no home, arming refused) for 10 vehicle seconds (2 s wall).
-    fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
-    mission = load_mission("quick", fixed)
+    mission = load_mission("quick", {**RULES, **FIXED_SOURCE})
     sim = Sim("ardupilot", mission=mission, gps_delay=4.0, ekf_delay=10.0)
     try:
         assert sim.server.now < 10.0  # the companion starts before the estimate is good
         summary = fly(
             sim, tmp_path, "--policy", "gradient", "--ready-timeout", "20",
-            "--set", "world.sources=[{position: [12.0, -8.0], height: 12.0}]",
+            "--set", FIXED_SOURCE_SET,
         )  # fmt: skip
     finally:
         sim.server.stop()
