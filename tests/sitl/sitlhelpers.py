@@ -1,0 +1,193 @@
+"""The real ArduCopter SITL (../shared/sitl/arducopter) as a test fixture.
+
+``ArduSitl`` starts one SITL process (instance ``-I N``, ``--sysid``) in its own working
+directory (eeprom.bin, logs/), waits until its SERIAL0 TCP server listens *without*
+connecting to it (the SITL starts its clock when the first client connects, so whoever
+connects first really is its first client: a cold start), and stops it with SIGTERM, then
+SIGKILL. Its dataflash log (``logs/*.BIN``) is read with pymavlink's DFReader: every GUIDED
+setpoint it accepted is a GUIP record, the ground truth for setpoint rate and gaps.
+
+The SITL binds 0.0.0.0, so it runs only while the session is in its private network
+namespace (tests/conftest.py); elsewhere the tests skip with the reason.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+SITL_DIR = REPO.parent / "shared" / "sitl"
+ARDUCOPTER = SITL_DIR / "arducopter"
+DEFAULTS = SITL_DIR / "copter.parm"
+
+
+def skip_reason() -> str | None:
+    """Why the SITL cannot run in this session, or None."""
+    if not ARDUCOPTER.exists():
+        return f"no ArduCopter SITL at {ARDUCOPTER}"
+    if not os.access(ARDUCOPTER, os.X_OK):
+        return f"{ARDUCOPTER} is not executable"
+    why_not = os.environ.get("FRL_TEST_NETNS_WHY_NOT", "tests/conftest.py did not run")
+    if why_not:
+        return f"the SITL binds 0.0.0.0 and runs only in a private network namespace: {why_not}"
+    return None
+
+
+def _listening(port: int) -> bool:
+    """A TCP socket listens on ``port`` (read from /proc, so nothing connects to it)."""
+    want = f":{port:04X}"
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            if fields[1].endswith(want) and fields[3] == "0A":  # 0A = LISTEN
+                return True
+    return False
+
+
+@dataclass(frozen=True)
+class GuidedSetpoint:
+    """One GUIP record: a GUIDED target the SITL accepted."""
+
+    time_s: float
+    """Vehicle seconds since boot."""
+    vel_ned: np.ndarray
+    """(3,) m/s, NED."""
+
+
+class ArduSitl:
+    """One real ArduCopter SITL process on loopback ports 5760 + 10 * instance."""
+
+    def __init__(
+        self,
+        workdir: Path,
+        *,
+        instance: int = 0,
+        sysid: int = 1,
+        speedup: float = 5.0,
+        home: tuple[float, float, float, float] = (36.3725, 127.3620, 60.0, 0.0),
+        params: dict[str, float] | None = None,
+    ) -> None:
+        self.workdir = Path(workdir)
+        self.instance = instance
+        self.sysid = sysid
+        self.speedup = speedup
+        self.home = home
+        self.params = dict(params or {})
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    # -- ports ------------------------------------------------------------------------
+
+    def port(self, serial: int = 0) -> int:
+        """TCP port of SERIAL0 (5760), SERIAL1 (5762) or SERIAL2 (5763), plus 10 N."""
+        return {0: 5760, 1: 5762, 2: 5763}[serial] + 10 * self.instance
+
+    def url(self, serial: int = 0) -> str:
+        """pymavlink URL of a serial port."""
+        return f"tcp:127.0.0.1:{self.port(serial)}"
+
+    def mavsdk_url(self, serial: int = 0) -> str:
+        return f"tcpout://127.0.0.1:{self.port(serial)}"
+
+    # -- lifecycle --------------------------------------------------------------------
+
+    def start(self, timeout: float = 20.0) -> ArduSitl:
+        """Start the process; returns once SERIAL0 listens (nobody has connected)."""
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        defaults = str(DEFAULTS)
+        if self.params:
+            extra = self.workdir / "test.parm"
+            extra.write_text("".join(f"{k} {v}\n" for k, v in self.params.items()))
+            defaults += f",{extra}"
+        lat, lon, alt, yaw = self.home
+        cmd = [
+            str(ARDUCOPTER),
+            "--model",
+            "+",
+            "--speedup",
+            f"{self.speedup:g}",
+            "--defaults",
+            defaults,
+            f"-I{self.instance}",
+            "--sysid",
+            str(self.sysid),
+            "--home",
+            f"{lat},{lon},{alt},{yaw}",
+            "-w",
+        ]
+        self._out = (self.workdir / "sitl.out").open("wb")
+        self._proc = subprocess.Popen(
+            cmd, cwd=self.workdir, stdout=self._out, stderr=subprocess.STDOUT
+        )
+        end = time.monotonic() + timeout
+        while not _listening(self.port(0)):
+            if self._proc.poll() is not None:
+                raise RuntimeError(
+                    f"SITL -I{self.instance} exited with {self._proc.returncode}: "
+                    f"{(self.workdir / 'sitl.out').read_text(errors='replace')[-500:]}"
+                )
+            if time.monotonic() > end:
+                self.stop()
+                raise RuntimeError(f"SITL -I{self.instance}: port {self.port(0)} never listened")
+            time.sleep(0.05)
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL after 5 s; the dataflash log is complete after this."""
+        proc = self._proc
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        self._out.close()
+        self._proc = None
+
+    def __enter__(self) -> ArduSitl:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- the SITL's own record --------------------------------------------------------
+
+    def logs(self) -> list[Path]:
+        """Dataflash logs, oldest first."""
+        return sorted((self.workdir / "logs").glob("*.BIN"), key=lambda p: p.stat().st_mtime)
+
+    def guided_setpoints(self) -> list[GuidedSetpoint]:
+        """Every GUIP record of every log: the setpoints the autopilot took."""
+        from pymavlink import DFReader
+
+        out: list[GuidedSetpoint] = []
+        for path in self.logs():
+            log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+            while True:
+                msg = log.recv_match(type="GUIP")
+                if msg is None:
+                    break
+                out.append(
+                    GuidedSetpoint(
+                        time_s=msg.TimeUS * 1e-6,
+                        vel_ned=np.array([msg.VX, msg.VY, msg.VZ], dtype=np.float64),
+                    )
+                )
+        return out
