@@ -34,6 +34,7 @@ import math
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Literal, Protocol
@@ -42,7 +43,7 @@ import numpy as np
 import torch
 
 from companion.actions import N_ACTIONS, STAY, best_direction, velocity_setpoints
-from companion.link import MAV, LinkError, Telemetry, VehicleLink
+from companion.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
 from companion.onboard import OnboardLearner
 from companion.perception import (
     PerceptionConfig,
@@ -104,8 +105,15 @@ class FlyOptions:
     battery_rtl_percent: int = 20
     arm: bool = True
     """The companion may arm the vehicle (else it waits for the pilot to)."""
-    ready_timeout_s: float = 60.0
-    """Wall seconds to wait for the autopilot, a position and home."""
+    ready_timeout_s: float = 120.0
+    """Wall seconds to wait for the autopilot to be ready: its HEARTBEAT, a position, home,
+    the pre-arm checks, and an accepted GUIDED and ARM (refusals are retried until then).
+    A cold ArduCopter takes ~42 vehicle seconds (MAVLINK_NOTES)."""
+    home_request_period_s: float = 2.0
+    """Vehicle seconds between GET_HOME_POSITION requests while home is missing (as MAVSDK
+    and MAVProxy pace theirs); a telemetry radio has no room for a flood."""
+    arm_retry_period_s: float = 1.0
+    """Vehicle seconds between retries of a command refused as "not now"."""
 
 
 @dataclass(frozen=True)
@@ -153,8 +161,15 @@ class Agent:
         virtual_gas: VirtualGas | None = None,
         log_file: Path | None = None,
         seed: int = 0,
+        progress: Callable[[str], None] | None = None,
     ) -> None:
+        """``progress``: called with a one-line status while the agent waits for the
+        autopilot ("waiting for the autopilot: Arm: Need Position Estimate (31 s)")."""
         self.link = link
+        self._progress = progress
+        self._ready_deadline = math.inf
+        self._waiting_since = time.monotonic()
+        self._last_wait: str | None = None
         self.mission = mission
         self.opt = options
         self.policy = policy
@@ -239,41 +254,88 @@ class Agent:
     # -- phases -----------------------------------------------------------------------
 
     def _ready(self) -> None:
+        """Wait until the autopilot says it can fly: a valid position (not 0, 0), home, gas
+        readings, and its pre-arm checks where it reports them (SYS_STATUS). Home is asked
+        for every ``home_request_period_s``; the wait is shown through ``progress``."""
+        self._waiting_since = time.monotonic()
+        self._ready_deadline = self._waiting_since + self.opt.ready_timeout_s
         flavour = self.link.wait_autopilot(self.opt.ready_timeout_s)
         self._event("autopilot", flavour=flavour, mav_type=self.link.mav_type)
         self.link.request_streams()
-        end = time.monotonic() + self.opt.ready_timeout_s
+        next_home = 0.0
         while True:
             tel = self.link.telemetry()
-            has_gas = tel.gas is not None or self.virtual_gas is not None
-            if tel.pos_enu is not None and tel.home_set and has_gas:
+            missing = self._not_ready(tel)
+            if not missing:
                 break
-            if time.monotonic() > end:
-                missing = [
-                    name
-                    for name, ok in (
-                        ("position", tel.pos_enu is not None),
-                        ("home", tel.home_set),
-                        ("gas readings", has_gas),
-                    )
-                    if not ok
-                ]
-                raise LinkError(f"not ready: no {', '.join(missing)}")
-            if not tel.home_set:
+            if time.monotonic() > self._ready_deadline:
+                raise LinkError(
+                    f"not ready after {self.opt.ready_timeout_s:g} s: {self._why(tel, missing)}"
+                )
+            if not tel.home_set and time.monotonic() >= next_home:
                 self.link.request_home()
+                next_home = time.monotonic() + self.opt.home_request_period_s / self.link.speedup
+            self._show_wait(self._why(tel, missing))
             time.sleep(0.05)
-        self._event("ready", position=_r(tel.pos_enu))
+        self._event("ready", position=_r(tel.pos_enu), prearm_ok=tel.prearm_ok)
+
+    def _not_ready(self, tel: Telemetry) -> list[str]:
+        """What the autopilot still lacks before the companion may take control."""
+        checks = (
+            ("no position", tel.pos_enu is not None),
+            ("no home", tel.home_set),
+            ("no gas readings", tel.gas is not None or self.virtual_gas is not None),
+            # The pilot arms with --no-arm: his checks, not ours.
+            ("pre-arm checks failing", tel.prearm_ok is not False or not self.opt.arm),
+        )
+        return [name for name, ok in checks if not ok]
+
+    def _why(self, tel: Telemetry, missing: list[str]) -> str:
+        """ "no home, pre-arm checks failing; PreArm: ..." with the autopilot's latest word."""
+        why = ", ".join(missing)
+        reason = _latest_reason(tel.statustext)
+        return "; ".join(part for part in (why, reason) if part)
+
+    def _show_wait(self, line: str) -> None:
+        text = f"waiting for the autopilot: {line} ({time.monotonic() - self._waiting_since:.0f} s)"
+        if line != self._last_wait:
+            self._last_wait = line
+            self._event("waiting", reason=line)
+        if self._progress is not None:
+            self._progress(text)
+
+    def _until_accepted(self, what: str, send: Callable[[], None]) -> None:
+        """``send`` a command until the autopilot accepts it: a "not now" refusal (FAILED,
+        TEMPORARILY_REJECTED) is retried every ``arm_retry_period_s`` with the autopilot's
+        reason shown, until the ready deadline; any other refusal raises at once."""
+        while True:
+            try:
+                send()
+                return
+            except CommandRefused as err:
+                if not err.retryable or time.monotonic() > self._ready_deadline:
+                    reason = _latest_reason(self.link.telemetry().statustext)
+                    raise LinkError(f"{what}: {err}" + (f" ({reason})" if reason else "")) from err
+                reason = _latest_reason(self.link.telemetry().statustext)
+                self._show_wait(reason or f"{what} refused (MAV_RESULT {err.result})")
+            pause_end = time.monotonic() + self.opt.arm_retry_period_s / self.link.speedup
+            while time.monotonic() < pause_end:
+                self._show_wait(self._last_wait or what)
+                time.sleep(0.05)
 
     def _take_control(self) -> None:
         link, opt = self.link, self.opt
         tel = link.telemetry()
         if link.flavour == "ardupilot":
-            link.set_mode("GUIDED")
+            # GUIDED needs a position estimate too: refused as FAILED until the EKF has one.
+            self._until_accepted("GUIDED", lambda: link.set_mode("GUIDED"))
             self._arm()
             link.takeoff(opt.takeoff_altitude, tel.home_amsl)
         else:
             self._arm()
             link.takeoff(opt.takeoff_altitude, tel.home_amsl)
+        waited = round(time.monotonic() - self._waiting_since, 2)
+        self._event("armed_and_taking_off", waited_s=waited)
         link.wait_until(
             "takeoff",
             lambda t: t.relative_alt is not None and t.relative_alt >= 0.9 * opt.takeoff_altitude,
@@ -310,7 +372,7 @@ class Agent:
 
     def _arm(self) -> None:
         if self.opt.arm:
-            self.link.arm()
+            self._until_accepted("ARM", self.link.arm)
         else:
             self._event("waiting_for_pilot_to_arm")
         self.link.wait_until("armed", lambda t: t.armed, vehicle_s=120.0)
@@ -683,6 +745,16 @@ class Agent:
         if self._log is not None:
             self._log.write(json.dumps(record, default=_jsonable) + "\n")
             self._log.flush()
+
+
+def _latest_reason(texts: tuple[str, ...]) -> str:
+    """The autopilot's latest word on why it will not arm or fly (``PreArm: ...``, ``Arm:
+    ...``, a mode change refused), or its latest message at all; "" when it said nothing."""
+    for text in reversed(texts):
+        low = text.lower()
+        if low.startswith(("prearm", "arm", "preflight")) or "fail" in low or "need" in low:
+            return text
+    return texts[-1] if texts else ""
 
 
 def _edges(polygon: tuple[tuple[float, float], ...]) -> np.ndarray:

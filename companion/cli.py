@@ -22,6 +22,7 @@ from companion.evaluate import (
     model_policy,
     random_policy,
 )
+from companion.link import LinkError
 from companion.plots import plot_final_positions, plot_scores
 from companion.policy import ActorCritic
 from companion.train import make_policy, train
@@ -39,6 +40,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (MissionError, CheckpointError, ValueError, OSError) as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return 2
+    except LinkError as exc:  # the vehicle could not be flown: refused, no answer, lost
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("companion: interrupted", file=sys.stderr)
         return 130
@@ -138,7 +142,11 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--time-limit", type=float, default=None, help="vehicle s of search")
     f.add_argument("--no-arm", action="store_true", help="wait for the pilot to arm")
     f.add_argument(
-        "--ready-timeout", type=float, default=60.0, help="wall s to wait for the autopilot"
+        "--ready-timeout",
+        type=float,
+        default=120.0,
+        help="wall s to wait for the autopilot to be ready and to accept GUIDED/ARM "
+        "(a cold ArduCopter takes ~42 vehicle s)",
     )
     f.add_argument("--log", type=Path, help="flight log, JSON lines")
     f.add_argument("--summary", type=Path, help="write the summary JSON here")
@@ -282,6 +290,58 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+_PYMAVLINK_SCHEMES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
+_MAVSDK_SCHEMES = (
+    "udpin://",
+    "udpout://",
+    "udp://",
+    "tcpin://",
+    "tcpout://",
+    "tcp://",
+    "serial://",
+)
+
+
+def _check_url(backend: str, url: str) -> None:
+    """A URL the chosen backend takes, else a one-line error that says which one would."""
+    if backend == "mavsdk":
+        if not url.startswith(_MAVSDK_SCHEMES):
+            raise ValueError(
+                f"--connect {url}: not a MAVSDK URL (udpin://HOST:PORT, tcpout://HOST:PORT, "
+                "serial:///dev/ttyACM0:57600); pymavlink URLs need --link pymavlink"
+            )
+    elif "://" in url or not (url.startswith(_PYMAVLINK_SCHEMES) or url.startswith("/")):
+        raise ValueError(
+            f"--connect {url}: not a pymavlink URL (udpin:HOST:PORT, tcp:HOST:PORT, "
+            "/dev/ttyACM0); MAVSDK URLs need --link mavsdk"
+        )
+
+
+class _ProgressLine:
+    """The agent's waiting line on stderr: rewritten in place on a terminal, one line per
+    change of reason otherwise (a log file stays readable)."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.last = ""
+
+    def __call__(self, line: str) -> None:
+        if self.tty:
+            print(f"\r\033[K{line}", end="", file=sys.stderr, flush=True)
+            self.last = line
+            return
+        reason = line.rsplit(" (", 1)[0]
+        if reason != self.last:
+            self.last = reason
+            print(line, file=sys.stderr, flush=True)
+
+    def finish(self) -> None:
+        """End a line left open on a terminal."""
+        if self.tty and self.last:
+            print(file=sys.stderr, flush=True)
+            self.last = ""
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     from companion.agent import Agent, FlyOptions
     from companion.link import MavlinkLink, VehicleLink
@@ -318,6 +378,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         ready_timeout_s=args.ready_timeout,
     )
     link: VehicleLink
+    _check_url(args.link, args.connect)
     if args.link == "mavsdk":
         if args.signing_key is not None:
             raise ValueError("--link mavsdk cannot sign: MAVSDK has no MAVLink signing")
@@ -325,7 +386,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
         link = MavsdkLink(args.connect, mission)
     else:
-        link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
+        try:
+            link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
+        except OSError as err:  # a refused TCP connection, a missing serial device
+            raise LinkError(f"--connect {args.connect}: {err.strerror or err}") from err
     learner = None
     background = None
     try:
@@ -343,6 +407,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             learner = OnboardLearner(
                 policy, mission, federation=background, checkpoint=args.checkpoint
             )
+        progress = _ProgressLine()
         virtual = None
         if args.gas == "virtual":
             import numpy as np
@@ -358,6 +423,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             learner=learner,
             virtual_gas=virtual,
             log_file=args.log,
+            progress=progress,
         )
         # SIGUSR1: take control back after an operator override (never on its own).
         import signal
@@ -369,6 +435,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         try:
             summary = agent.run()
         finally:
+            progress.finish()
             if main_thread:
                 signal.signal(signal.SIGUSR1, previous)
     finally:

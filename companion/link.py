@@ -81,7 +81,17 @@ ArduPilot applies them to the port (channel) the request came in on."""
 
 log = logging.getLogger("companion.link")
 
+PREARM_CHECK = 0x10000000
+"""SYS_STATUS sensor bit MAV_SYS_STATUS_PREARM_CHECK: the autopilot's pre-arm checks pass."""
+
+RETRYABLE_RESULTS = frozenset({MAV.MAV_RESULT_TEMPORARILY_REJECTED, MAV.MAV_RESULT_FAILED})
+"""MAV_RESULTs that mean "not now": ArduPilot answers an ARM before its position estimate
+with FAILED, PX4 a failed preflight check with TEMPORARILY_REJECTED. DENIED, UNSUPPORTED
+and the rest are final."""
+
 __all__ = [
+    "PREARM_CHECK",
+    "CommandRefused",
     "Flavour",
     "LinkError",
     "MavlinkLink",
@@ -89,12 +99,33 @@ __all__ = [
     "VehicleLink",
     "clock_rate",
     "mode_name",
+    "valid_fix",
     "wait_for_telemetry",
 ]
 
 
 class LinkError(RuntimeError):
     """The autopilot did not answer, refused, or the link is gone."""
+
+
+class CommandRefused(LinkError):
+    """The autopilot answered a command with a MAV_RESULT other than ACCEPTED."""
+
+    def __init__(self, command: int, result: int) -> None:
+        super().__init__(f"command {command}: refused with MAV_RESULT {result}")
+        self.command = command
+        self.result = result
+
+    @property
+    def retryable(self) -> bool:
+        """The autopilot may accept it later (FAILED, TEMPORARILY_REJECTED)."""
+        return self.result in RETRYABLE_RESULTS
+
+
+def valid_fix(lat_deg: float, lon_deg: float) -> bool:
+    """A reported position is a position: ArduPilot streams GLOBAL_POSITION_INT at
+    lat = lon = 0 until its GPS is found (MAVLINK_NOTES); (0, 0) is no position."""
+    return math.isfinite(lat_deg) and math.isfinite(lon_deg) and (lat_deg, lon_deg) != (0, 0)
 
 
 def mode_name(flavour: Flavour, custom_mode: int) -> str:
@@ -146,6 +177,9 @@ class Telemetry:
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(m, 3) ENU positions of the other swarm members heard."""
     statustext: tuple[str, ...] = ()
+    prearm_ok: bool | None = None
+    """The autopilot's pre-arm checks pass (SYS_STATUS bit ``PREARM_CHECK``); None when it
+    does not report them (no SYS_STATUS yet, or the bit not present)."""
 
 
 def clock_rate(points: list[tuple[float, int]]) -> float:
@@ -228,6 +262,7 @@ class LinkState:
         self._battery: int | None = None
         self._heartbeat = 0.0
         self._texts: list[str] = []
+        self._prearm: bool | None = None
 
     flavour: Flavour | None
     """ardupilot or px4 once the autopilot's HEARTBEAT is seen (set by the link)."""
@@ -268,6 +303,7 @@ class LinkState:
                 nearest_clearance=None if dec is None else dec.nearest_clearance,
                 neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
                 statustext=tuple(self._texts[-20:]),
+                prearm_ok=self._prearm,
             )
 
     def wait_position(self, after_ms: int, timeout: float) -> bool:
@@ -281,6 +317,12 @@ class LinkState:
     ) -> Telemetry:
         """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
         return wait_for_telemetry(self, what, predicate, vehicle_s)  # type: ignore[arg-type]
+
+    def _take_sys_status(self, present: int, health: int, battery_remaining: int) -> None:
+        """SYS_STATUS (under the state lock): battery and the pre-arm check."""
+        if battery_remaining >= 0:
+            self._battery = int(battery_remaining)
+        self._prearm = bool(health & PREARM_CHECK) if present & PREARM_CHECK else None
 
 
 class MavlinkLink(LinkState):
@@ -413,7 +455,7 @@ class MavlinkLink(LinkState):
                 self._acks.pop(cmd, None)
         result = box[0]
         if check and result != MAV.MAV_RESULT_ACCEPTED:
-            raise LinkError(f"command {cmd}: refused with MAV_RESULT {result}")
+            raise CommandRefused(cmd, result)
         return result
 
     def request_home(self) -> None:
@@ -552,12 +594,13 @@ class MavlinkLink(LinkState):
             return
         with self._state_lock:
             if kind == "GLOBAL_POSITION_INT":
-                lla = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-                self._pos = self.frame.to_enu([lla])[0]
-                self._vel = np.array([msg.vy, msg.vx, -msg.vz], dtype=np.float64) / 100.0
-                self._rel_alt = msg.relative_alt * 1e-3
                 now = time.monotonic()
-                self._received = now
+                lla = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+                if valid_fix(lla[0], lla[1]):  # before the GPS: only the clock
+                    self._pos = self.frame.to_enu([lla])[0]
+                    self._vel = np.array([msg.vy, msg.vx, -msg.vz], dtype=np.float64) / 100.0
+                    self._rel_alt = msg.relative_alt * 1e-3
+                    self._received = now
                 self._boot_ms = int(msg.time_boot_ms)
                 self._clock.append((now, self._boot_ms))
                 self._position_cond.notify_all()
@@ -569,8 +612,11 @@ class MavlinkLink(LinkState):
             elif kind == "EXTENDED_SYS_STATE":
                 self._landed = int(msg.landed_state)
             elif kind == "SYS_STATUS":
-                if msg.battery_remaining >= 0:
-                    self._battery = int(msg.battery_remaining)
+                self._take_sys_status(
+                    msg.onboard_control_sensors_present,
+                    msg.onboard_control_sensors_health,
+                    msg.battery_remaining,
+                )
             elif kind == "STATUSTEXT":
                 self._texts.append(str(msg.text))
             elif kind == "COMMAND_ACK":

@@ -85,10 +85,12 @@ from companion.link import (
     ARDUPILOT_MODES,
     MAV,
     PX4_MODES,
+    CommandRefused,
     Flavour,
     LinkError,
     LinkState,
     clock_rate,
+    valid_fix,
 )
 from missions import Mission
 from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
@@ -115,9 +117,11 @@ RAW_MESSAGES = (
     "DISTANCE_SENSOR",
     "ATTITUDE",
     "ADSB_VEHICLE",
+    "SYS_STATUS",
 )
-"""What the link takes through MavlinkDirect: the autopilot's heartbeat and clock, and the
-payload (docs/payload.md; ATTITUDE turns the nearest-object direction)."""
+"""What the link takes through MavlinkDirect: the autopilot's heartbeat and clock, the
+payload (docs/payload.md; ATTITUDE turns the nearest-object direction), and SYS_STATUS for
+the pre-arm check (MAVSDK's own ``health`` does not say why it is not armable)."""
 
 # MAVSDK FlightMode (by name) -> our mode names, per flavour.
 _PX4_FROM_MAVSDK = {
@@ -509,7 +513,7 @@ class MavsdkLink(LinkState):
 
     def _on_position(self, p: Any) -> None:
         lla = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m)
-        if not all(math.isfinite(v) for v in lla):
+        if not all(math.isfinite(v) for v in lla) or not valid_fix(lla[0], lla[1]):
             return
         pos = self.frame.to_enu([lla])[0]
         now = time.monotonic()
@@ -603,6 +607,14 @@ class MavsdkLink(LinkState):
                     self._clock.pop(0)
                 self._position_cond.notify_all()
             return
+        if kind == "SYS_STATUS":
+            with self._state_lock:
+                self._take_sys_status(
+                    int(msg.onboard_control_sensors_present),
+                    int(msg.onboard_control_sensors_health),
+                    -1,  # the battery comes from MAVSDK's battery plugin
+                )
+            return
         decoder = self.decoder
         if decoder is not None:
             with self._state_lock:
@@ -675,7 +687,7 @@ class MavsdkLink(LinkState):
         except (ValueError, KeyError, TypeError) as err:
             raise LinkError(f"command {cmd}: no COMMAND_ACK from the autopilot") from err
         if check and result != MAV.MAV_RESULT_ACCEPTED:
-            raise LinkError(f"command {cmd}: refused with MAV_RESULT {result}")
+            raise CommandRefused(cmd, result)
         return result
 
     def request_home(self) -> None:
@@ -735,8 +747,20 @@ class MavsdkLink(LinkState):
         await self._offboard.start()
 
     def arm(self) -> None:
+        """ARM_DISARM through MavlinkDirect (the MAV_RESULT tells a "not yet" from a "no"),
+        else MAVSDK's ``action.arm``, whose refusals all count as "not yet"."""
         self._require()
-        self._call("action.arm", self._action.arm())
+        if self._direct is not None:
+            self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            return
+        try:
+            self._call("action.arm", self._action.arm())
+        except LinkError as err:
+            if "DENIED" in str(err) or "FAILED" in str(err) or "BUSY" in str(err):
+                raise CommandRefused(
+                    MAV.MAV_CMD_COMPONENT_ARM_DISARM, MAV.MAV_RESULT_TEMPORARILY_REJECTED
+                ) from err
+            raise
 
     def takeoff(self, altitude_above_home: float, home_amsl: float | None) -> None:
         """``action.set_takeoff_altitude`` (metres above home), then ``action.takeoff``."""

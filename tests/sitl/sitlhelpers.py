@@ -187,7 +187,45 @@ class ArduSitl:
                 out.append(
                     GuidedSetpoint(
                         time_s=msg.TimeUS * 1e-6,
-                        vel_ned=np.array([msg.VX, msg.VY, msg.VZ], dtype=np.float64),
+                        vel_ned=np.array([msg.vX, msg.vY, msg.vZ], dtype=np.float64),
                     )
                 )
         return out
+
+
+def track_enu(sitl: ArduSitl, origin: tuple[float, float, float]) -> np.ndarray:
+    """(n, 4) of the SITL's own POS records: vehicle seconds, then east, north, height above
+    home (m) in the local frame around ``origin`` (lat, lon, alt)."""
+    import pymap3d
+    from pymavlink import DFReader
+
+    rows: list[tuple[float, float, float, float]] = []
+    for path in sitl.logs():
+        log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+        while True:
+            msg = log.recv_match(type="POS")
+            if msg is None:
+                break
+            if msg.Lat == 0 and msg.Lng == 0:
+                continue
+            rows.append((msg.TimeUS * 1e-6, msg.Lat, msg.Lng, msg.RelHomeAlt))
+    if not rows:
+        return np.zeros((0, 4))
+    t, lat, lon, rel = (np.array(c) for c in zip(*rows, strict=True))
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, origin[2], *origin)
+    return np.column_stack([t, e, n, rel])
+
+
+def mode_changes(sitl: ArduSitl) -> list[tuple[float, int]]:
+    """(vehicle seconds, mode number) of every MODE record."""
+    from pymavlink import DFReader
+
+    out: list[tuple[float, int]] = []
+    for path in sitl.logs():
+        log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+        while True:
+            msg = log.recv_match(type="MODE")
+            if msg is None:
+                break
+            out.append((msg.TimeUS * 1e-6, int(msg.ModeNum)))
+    return out

@@ -1,0 +1,171 @@
+"""The unchanged companion flies the real ArduCopter SITL from a cold start.
+
+Each SITL listens with nobody connected; the companion (the real ``companion fly`` command,
+as its own process) is its first client, so it meets the whole boot: positions at lat = lon
+= 0, no home for ~20 vehicle s, arming refused (``Arm: Need Position Estimate``) until
+~42 vehicle s. Truth comes from the SITL itself: its dataflash log (POS for the track, GUIP
+for every GUIDED setpoint it accepted, MODE for mode changes), never from the companion.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sitlhelpers import ArduSitl, mode_changes, track_enu
+
+from missions import load_mission
+
+REPO = Path(__file__).resolve().parents[2]
+COMPANION = str(Path(sys.executable).parent / "companion")
+CHECKPOINT = REPO / "tests" / "data" / "quick_frl_rules.safetensors"
+SOURCE_ENU = (12.0, -8.0, 12.0)
+"""A source at a known place: east, north, height (the virtual gas sensor's datum)."""
+SOURCE_SET = f"world.sources=[{{position: [{SOURCE_ENU[0]}, {SOURCE_ENU[1]}], height: {SOURCE_ENU[2]}}}]"
+RULES = ("--set", "safety.separation_rule=true", "--set", "safety.obstacle_rule=true")
+SPEEDUP = 5.0
+MISSION = load_mission("quick")
+ORIGIN = (MISSION.area.origin.lat, MISSION.area.origin.lon, MISSION.area.origin.alt)
+
+
+def fly_cli(
+    url: str, out: Path, *extra: str, link: str = "pymavlink", timeout: float = 150.0
+) -> tuple[int, dict[str, Any], str]:
+    """``companion fly`` on ``url`` as its own process: (exit code, summary, stderr)."""
+    summary = out / "summary.json"
+    cmd = [
+        COMPANION, "fly", "--connect", url, "--link", link, "--mission", "quick",
+        "--model", str(CHECKPOINT), "--gas", "virtual", "--set", SOURCE_SET, *RULES,
+        "--summary", str(summary), "--log", str(out / "flight.jsonl"), *extra,
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    data = json.loads(summary.read_text()) if summary.exists() else {}
+    return proc.returncode, data, proc.stderr
+
+
+def setpoint_gaps(sitl: ArduSitl, after_s: float, before_s: float) -> np.ndarray:
+    """Vehicle seconds between the GUIP records the SITL logged in [after_s, before_s]."""
+    times = np.array([g.time_s for g in sitl.guided_setpoints()])
+    times = times[(times >= after_s) & (times <= before_s)]
+    return np.diff(times)
+
+
+def assert_reached_and_landed(sitl: ArduSitl) -> np.ndarray:
+    """The SITL's own track came within the success threshold of the source and ended on
+    the ground; returns the track."""
+    track = track_enu(sitl, ORIGIN)
+    assert track.shape[0] > 50
+    source = np.array(SOURCE_ENU)
+    # The source height counts from the origin's altitude; POS heights are above home,
+    # and home is the origin here (the SITL's --home is the mission origin).
+    closest = float(np.min(np.linalg.norm(track[:, 1:4] - source, axis=1)))
+    assert closest <= MISSION.episode.success_threshold, closest
+    assert track[-1, 3] < 0.5, f"not on the ground: {track[-1, 3]:.2f} m above home"
+    return track
+
+
+@pytest.mark.parametrize("link", ["pymavlink", "mavsdk"])
+def test_a_cold_sitl_is_flown_to_the_source_and_landed(
+    link: str, sitls: Callable[..., ArduSitl], tmp_path: Path
+) -> None:
+    sitl = sitls(speedup=SPEEDUP)
+    url = sitl.url() if link == "pymavlink" else sitl.mavsdk_url()
+
+    code, summary, stderr = fly_cli(url, tmp_path, link=link)
+    sitl.stop()
+
+    assert code == 0, stderr[-2000:]
+    assert summary["end_reason"] == "arrived" and summary["landed"]
+    # The boot was waited out, and the user was told why.
+    assert "waiting for the autopilot" in stderr
+    assert "Need Position Estimate" in stderr or "pre-arm" in stderr
+    assert "Traceback" not in stderr
+    assert_reached_and_landed(sitl)
+    # The SITL's record of the setpoints it took: the stream never paused near its 3 s
+    # GUID_TIMEOUT. pymavlink sends at the companion's 10 Hz; MAVSDK re-sends at 20 Hz.
+    guided = [m for m in mode_changes(sitl) if m[1] == 4]
+    landing = [m for m in mode_changes(sitl) if m[1] == 9]
+    assert guided and landing
+    gaps = setpoint_gaps(sitl, guided[-1][0] + 6.0, landing[-1][0] - 0.5)
+    assert gaps.size >= 10
+    assert float(np.median(gaps)) <= 0.11
+    assert float(gaps.max()) < 1.0, gaps.max()
+
+
+def test_errors_of_the_command_line_are_one_line(tmp_path: Path) -> None:
+    """A URL of the other backend is bad input (exit 2); nobody listening is a vehicle that
+    could not be flown (exit 1); never a traceback."""
+    cases = [
+        (["--link", "mavsdk", "--connect", "tcp:127.0.0.1:5760"], 2, "not a MAVSDK URL"),
+        (["--connect", "tcpout://127.0.0.1:5760"], 2, "not a pymavlink URL"),
+        (["--connect", "tcp:127.0.0.1:9"], 1, "--connect tcp:127.0.0.1:9"),
+        (["--connect", "udpin:127.0.0.1:14999", "--ready-timeout", "1"], 1, "HEARTBEAT"),
+    ]
+    for args, want_code, want_text in cases:
+        cmd = [COMPANION, "fly", "--mission", "quick", "--policy", "gradient", *args]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == want_code, (args, proc.stderr)
+        assert "Traceback" not in proc.stderr, proc.stderr
+        assert want_text in proc.stderr, proc.stderr
+        assert len([ln for ln in lines if "error" in ln]) == 1, proc.stderr
+
+
+@pytest.mark.slow
+def test_an_operator_override_on_the_sitl_stops_the_commanding_for_good(
+    sitls: Callable[..., ArduSitl], tmp_path: Path
+) -> None:
+    """A GCS on SERIAL1 holds RC centred and switches to LOITER while the companion flies a
+    long search: the companion stops, and the SITL takes no GUIDED setpoint after that."""
+    from pymavlink import mavutil
+
+    sitl = sitls(speedup=SPEEDUP)
+    proc = subprocess.Popen(
+        [
+            COMPANION, "fly", "--connect", sitl.url(), "--mission", "quick", "--policy",
+            "gradient", "--gas", "virtual", "--set", SOURCE_SET, "--set",
+            "episode.arrival_concentration=1e9", "--time-limit", "40", "--end", "hold",
+            "--summary", str(tmp_path / "summary.json"), "--log", str(tmp_path / "flight.jsonl"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    gcs = mavutil.mavlink_connection(sitl.url(1), source_system=255, autoreconnect=False)
+    try:
+        gcs.wait_heartbeat(timeout=30)
+        log = tmp_path / "flight.jsonl"
+        end = time.monotonic() + 90
+        while '"in_control"' not in (log.read_text() if log.exists() else ""):
+            assert time.monotonic() < end and proc.poll() is None, "the companion never flew"
+            time.sleep(0.2)
+        time.sleep(1.0)
+        for _ in range(10):  # RC centred, as a pilot's idle sticks, then LOITER
+            gcs.mav.rc_channels_override_send(1, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0)
+            time.sleep(0.05)
+        gcs.mav.command_long_send(1, 1, 176, 0, 1, 5, 0, 0, 0, 0, 0)
+        while proc.poll() is None and time.monotonic() < end:
+            gcs.mav.rc_channels_override_send(1, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0)
+            time.sleep(0.1)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        gcs.close()
+    sitl.stop()
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["end_reason"] == "operator_override", summary
+    assert proc.returncode == 1
+    loiter = [t for t, mode in mode_changes(sitl) if mode == 5]
+    assert loiter, mode_changes(sitl)
+    after = [g for g in sitl.guided_setpoints() if g.time_s > loiter[0] + 0.2]
+    assert after == []
+    assert all(mode != 4 for t, mode in mode_changes(sitl) if t > loiter[0])
