@@ -53,6 +53,7 @@ from companion.perception import (
     sensed_gradient,
 )
 from companion.safety import obstacle_filter, separation_filter
+from companion.swarm_link import SwarmLink
 from companion.virtual_gas import VirtualGas
 from missions import Mission
 from sim_vehicle import sensor_offsets
@@ -162,10 +163,14 @@ class Agent:
         log_file: Path | None = None,
         seed: int = 0,
         progress: Callable[[str], None] | None = None,
+        swarm: SwarmLink | None = None,
     ) -> None:
         """``progress``: called with a one-line status while the agent waits for the
-        autopilot ("waiting for the autopilot: Arm: Need Position Estimate (31 s)")."""
+        autopilot ("waiting for the autopilot: Arm: Need Position Estimate (31 s)").
+        ``swarm``: the other companions' positions, for the separation rule, beside the
+        neighbours the vehicle's own payload reports."""
         self.link = link
+        self.swarm = swarm
         self._progress = progress
         self._ready_deadline = math.inf
         self._waiting_since = time.monotonic()
@@ -241,6 +246,13 @@ class Agent:
                 "uploads": self.learner.uploads,
                 "globals_adopted": self.learner.globals_adopted,
                 "global_version": self.learner.global_version,
+            },
+            "swarm": None
+            if self.swarm is None
+            else {
+                "peers_heard": len(self.swarm.peers_heard),
+                "positions_received": self.swarm.received,
+                "positions_sent": self.swarm.sent,
             },
             "final_position_enu": None
             if self.link.telemetry().pos_enu is None
@@ -529,9 +541,12 @@ class Agent:
                 safety.max_accel,
                 self.mission.swarm.uav_radius + safety.obstacle_margin,
             )
-        if safety.separation_rule and tel.neighbours.shape[0] > 0 and tel.pos_enu is not None:
-            positions = np.vstack([tel.pos_enu[None, :], tel.neighbours])
-            actions = np.concatenate([chosen, np.full(tel.neighbours.shape[0], STAY)])
+        neighbours = tel.neighbours
+        if self.swarm is not None:
+            neighbours = np.vstack([neighbours, self.swarm.neighbours()])
+        if safety.separation_rule and neighbours.shape[0] > 0 and tel.pos_enu is not None:
+            positions = np.vstack([tel.pos_enu[None, :], neighbours])
+            actions = np.concatenate([chosen, np.full(neighbours.shape[0], STAY)])
             chosen = separation_filter(
                 positions,
                 actions,

@@ -11,7 +11,9 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 
 from companion.evaluate import (
@@ -28,6 +30,10 @@ from companion.policy import ActorCritic
 from companion.train import make_policy, train
 from companion.weights import CheckpointError, load_checkpoint
 from missions import Mission, MissionError, load_mission, parse_overrides
+
+if TYPE_CHECKING:
+    from companion.link import VehicleLink
+    from companion.swarm_link import SwarmLink
 
 DEFAULT_MISSION = "paper_gas_search"
 
@@ -147,6 +153,19 @@ def _parser() -> argparse.ArgumentParser:
         default=120.0,
         help="wall s to wait for the autopilot to be ready and to accept GUIDED/ARM "
         "(a cold ArduCopter takes ~42 vehicle s)",
+    )
+    f.add_argument(
+        "--swarm-listen",
+        metavar="URL",
+        help="share positions with the other companions: this companion reads them here "
+        "(udpin:HOST:PORT); each peer is a --swarm-peer",
+    )
+    f.add_argument(
+        "--swarm-peer",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="another companion's --swarm-listen, as udpout:HOST:PORT (repeat per peer)",
     )
     f.add_argument("--log", type=Path, help="flight log, JSON lines")
     f.add_argument("--summary", type=Path, help="write the summary JSON here")
@@ -342,9 +361,28 @@ class _ProgressLine:
             self.last = ""
 
 
+def _swarm_link(args: argparse.Namespace, link: VehicleLink, mission: Mission) -> SwarmLink:
+    """The position sharing of ``--swarm-listen``/``--swarm-peer``, under the vehicle's id."""
+    from companion.swarm_link import SwarmLink
+    from sim_vehicle.payload import GeodeticFrame
+
+    for url in (args.swarm_listen, *args.swarm_peer):
+        _check_url("pymavlink", url)
+    link.wait_autopilot(args.ready_timeout)
+    origin = mission.area.origin
+
+    def position() -> np.ndarray | None:
+        return link.telemetry().pos_enu
+
+    frame = GeodeticFrame(origin.lat, origin.lon, origin.alt)
+    return SwarmLink(
+        args.swarm_listen, args.swarm_peer, frame, int(link.target_system or 1), position
+    )
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     from companion.agent import Agent, FlyOptions
-    from companion.link import MavlinkLink, VehicleLink
+    from companion.link import MavlinkLink
 
     if not args.setpoint_rate >= 5.0:
         raise ValueError(f"--setpoint-rate must be at least 5 Hz, got {args.setpoint_rate}")
@@ -392,6 +430,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             raise LinkError(f"--connect {args.connect}: {err.strerror or err}") from err
     learner = None
     background = None
+    swarm = None
+    if args.swarm_peer and args.swarm_listen is None:
+        raise ValueError("--swarm-peer needs --swarm-listen (where the peers send theirs)")
     try:
         if args.learn:
             from companion.onboard import OnboardLearner
@@ -408,10 +449,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                 policy, mission, federation=background, checkpoint=args.checkpoint
             )
         progress = _ProgressLine()
+        if args.swarm_listen is not None:
+            swarm = _swarm_link(args, link, mission)
         virtual = None
         if args.gas == "virtual":
-            import numpy as np
-
             from companion.virtual_gas import VirtualGas
 
             virtual = VirtualGas(mission, np.random.default_rng(0))
@@ -424,6 +465,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             virtual_gas=virtual,
             log_file=args.log,
             progress=progress,
+            swarm=swarm,
         )
         # SIGUSR1: take control back after an operator override (never on its own).
         import signal
@@ -439,6 +481,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             if main_thread:
                 signal.signal(signal.SIGUSR1, previous)
     finally:
+        if swarm is not None:
+            swarm.close()
         if learner is not None:
             learner.close()
         if background is not None:

@@ -16,16 +16,32 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from missions import load_mission
+
 REPO = Path(__file__).resolve().parents[2]
 SITL_DIR = REPO.parent / "shared" / "sitl"
 ARDUCOPTER = SITL_DIR / "arducopter"
 DEFAULTS = SITL_DIR / "copter.parm"
+
+# What the companion flights on the SITL share.
+COMPANION = str(Path(sys.executable).parent / "companion")
+CHECKPOINT = REPO / "tests" / "data" / "quick_frl_rules.safetensors"
+SOURCE_ENU = (12.0, -8.0, 12.0)
+"""A source at a known place: east, north, height (the virtual gas sensor's datum)."""
+SOURCE_SET = (
+    f"world.sources=[{{position: [{SOURCE_ENU[0]}, {SOURCE_ENU[1]}], height: {SOURCE_ENU[2]}}}]"
+)
+RULES = ("--set", "safety.separation_rule=true", "--set", "safety.obstacle_rule=true")
+MISSION = load_mission("quick")
+ORIGIN = (MISSION.area.origin.lat, MISSION.area.origin.lon, MISSION.area.origin.alt)
+"""The quick mission's geodetic origin: the SITLs' home (and the ENU frame's origin)."""
 
 
 def skip_reason() -> str | None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,20 +18,20 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sitlhelpers import ArduSitl, mode_changes, track_enu
+from sitlhelpers import (
+    CHECKPOINT,
+    COMPANION,
+    MISSION,
+    ORIGIN,
+    RULES,
+    SOURCE_ENU,
+    SOURCE_SET,
+    ArduSitl,
+    mode_changes,
+    track_enu,
+)
 
-from missions import load_mission
-
-REPO = Path(__file__).resolve().parents[2]
-COMPANION = str(Path(sys.executable).parent / "companion")
-CHECKPOINT = REPO / "tests" / "data" / "quick_frl_rules.safetensors"
-SOURCE_ENU = (12.0, -8.0, 12.0)
-"""A source at a known place: east, north, height (the virtual gas sensor's datum)."""
-SOURCE_SET = f"world.sources=[{{position: [{SOURCE_ENU[0]}, {SOURCE_ENU[1]}], height: {SOURCE_ENU[2]}}}]"
-RULES = ("--set", "safety.separation_rule=true", "--set", "safety.obstacle_rule=true")
 SPEEDUP = 5.0
-MISSION = load_mission("quick")
-ORIGIN = (MISSION.area.origin.lat, MISSION.area.origin.lon, MISSION.area.origin.alt)
 
 
 def fly_cli(
