@@ -31,6 +31,8 @@ from sitlhelpers import (
     track_enu,
 )
 
+from missions import load_mission
+
 SPEEDUP = 5.0
 
 
@@ -168,3 +170,116 @@ def test_an_operator_override_on_the_sitl_stops_the_commanding_for_good(
     after = [g for g in sitl.guided_setpoints() if g.time_s > loiter[0] + 0.2]
     assert after == []
     assert all(mode != 4 for t, mode in mode_changes(sitl) if t > loiter[0])
+
+
+class Leaver:
+    """A policy that always flies one of the 27 moves: it tries to leave the area."""
+
+    def __init__(self, action: int) -> None:
+        self.action = action
+
+    def act(
+        self, obs: np.ndarray, generator: Any, greedy: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array([self.action]), np.zeros(1), np.zeros(1)
+
+
+def fence_excursion(track: np.ndarray) -> float:
+    """Metres the (t, e, n, up) track went outside the mission's box and altitude band
+    (the band counted only while flying above its floor, not on take-off and landing)."""
+    (e0, e1), (n0, n1) = MISSION.area.bounds
+    e, n, up = track[:, 1], track[:, 2], track[:, 3]
+    out = np.maximum.reduce([e0 - e, e - e1, n0 - n, n - n1, up - MISSION.area.altitude.max])
+    return float(max(0.0, out.max()))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("direction", [(1.0, 0.0, 1.0), (-1.0, -1.0, 0.0)])
+def test_a_policy_that_tries_to_leave_never_leaves_the_fence_on_the_sitl(
+    direction: tuple[float, float, float], sitls: Callable[..., ArduSitl]
+) -> None:
+    """The companion's own geofence (no autopilot fence) against the real vehicle's
+    dynamics: flying at a wall at full speed, it stops inside."""
+    from companion.actions import DIRECTIONS
+    from companion.agent import Agent, FlyOptions
+    from companion.link import MavlinkLink
+    from companion.virtual_gas import VirtualGas
+
+    sitl = sitls(speedup=SPEEDUP)
+    mission = load_mission("quick", {"world.sources": [{"position": [12.0, -8.0], "height": 12.0}]})
+    link = MavlinkLink(sitl.url(), mission)
+    options = FlyOptions(
+        decision_period_s=mission.episode.decision_period,
+        takeoff_altitude=mission.swarm.start_altitude,
+        time_limit_s=40.0,
+        end="land",
+    )
+    action = int(np.argmax(DIRECTIONS @ np.array(direction)))
+    virtual = VirtualGas(mission, np.random.default_rng(0))
+    agent = Agent(link, mission, options, policy=Leaver(action), virtual_gas=virtual)
+    try:
+        summary = agent.run()
+    finally:
+        link.close()
+    sitl.stop()
+
+    assert summary["end_reason"] == "time_limit", summary
+    assert summary["interventions"].get("geofence", 0) >= 1
+    track = track_enu(sitl, ORIGIN)
+    (e0, e1), (n0, n1) = mission.area.bounds
+    # It got to the wall (the fence margin is 2 m): the test flew what it claims.
+    reach = max(track[:, 1].max() - e1, e0 - track[:, 1].min(), track[:, 2].max() - n1,
+                n0 - track[:, 2].min())  # fmt: skip
+    assert reach > -mission.safety.geofence_margin - 1.5, reach
+    assert fence_excursion(track) == 0.0
+
+
+@pytest.mark.slow
+def test_learns_on_board_and_federates_while_flying_the_sitl(
+    sitls: Callable[..., ArduSitl], tmp_path: Path
+) -> None:
+    from companion.flight import perception_config
+    from companion.train import make_policy
+    from fedserver.client import FedClient
+    from fedserver.codec import save_file
+    from fedserver.local import LocalServer
+
+    mission = load_mission("quick")
+    obs_dim = perception_config(mission, 1.0).state_size
+    init = tmp_path / "init.safetensors"
+    save_file(init, make_policy(mission, 1, obs_dim, seed=0).get_weights(0))
+    server = LocalServer(
+        tmp_path / "fed",
+        mission="quick",
+        init_model=init,
+        clients=1,
+        overrides=["federation.server.mode=async", "federation.server.async_buffer=1"],
+    ).start()
+    sitl = sitls(speedup=SPEEDUP)
+    try:
+        summary_path = tmp_path / "summary.json"
+        cmd = [
+            COMPANION, "fly", "--connect", sitl.url(), "--mission", "quick", "--learn",
+            "--fedserver", server.url, "--client-id", "uav1", "--gas", "virtual",
+            "--set", SOURCE_SET, *RULES, "--set", "episode.arrival_concentration=1e9",
+            "--time-limit", "45", "--end", "land",
+            "--checkpoint", str(tmp_path / "ckpt.safetensors"), "--summary", str(summary_path),
+        ]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)
+        status = FedClient(server.url, "uav1").status()
+    finally:
+        server.stop()
+        sitl.stop()
+
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    learning = json.loads(summary_path.read_text())["learning"]
+    assert learning["updates"] >= 1 and learning["uploads"] >= 1
+    assert status["accepted"] >= 1 and status["version"] >= 1
+    assert learning["globals_adopted"] >= 1
+    assert (tmp_path / "ckpt.safetensors").exists()
+    assert fence_excursion(track_enu(sitl, ORIGIN)) == 0.0
+    # Learning ran beside the stream: the SITL saw no setpoint gap near GUID_TIMEOUT.
+    guided = [t for t, mode in mode_changes(sitl) if mode == 4]
+    landing = [t for t, mode in mode_changes(sitl) if mode == 9]
+    gaps = setpoint_gaps(sitl, guided[-1] + 6.0, landing[-1] - 0.5)
+    assert gaps.size > 100 and float(gaps.max()) < 1.0, gaps.max()
