@@ -18,8 +18,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -189,42 +191,36 @@ class ArduSitl:
         """Dataflash logs, oldest first."""
         return sorted((self.workdir / "logs").glob("*.BIN"), key=lambda p: p.stat().st_mtime)
 
-    def guided_setpoints(self) -> list[GuidedSetpoint]:
-        """Every GUIP record of every log: the setpoints the autopilot took."""
+    def records(self, kind: str) -> Iterator[Any]:
+        """Every dataflash record of one type (GUIP, POS, MODE, ...), oldest log first."""
         from pymavlink import DFReader
 
-        out: list[GuidedSetpoint] = []
         for path in self.logs():
             log = DFReader.DFReader_binary(str(path), zero_time_base=True)
-            while True:
-                msg = log.recv_match(type="GUIP")
-                if msg is None:
-                    break
-                out.append(
-                    GuidedSetpoint(
-                        time_s=msg.TimeUS * 1e-6,
-                        vel_ned=np.array([msg.vX, msg.vY, msg.vZ], dtype=np.float64),
-                    )
-                )
-        return out
+            while (msg := log.recv_match(type=kind)) is not None:
+                yield msg
+
+    def guided_setpoints(self) -> list[GuidedSetpoint]:
+        """Every GUIP record: the setpoints the autopilot took."""
+        return [
+            GuidedSetpoint(
+                time_s=msg.TimeUS * 1e-6,
+                vel_ned=np.array([msg.vX, msg.vY, msg.vZ], dtype=np.float64),
+            )
+            for msg in self.records("GUIP")
+        ]
 
 
 def track_enu(sitl: ArduSitl, origin: tuple[float, float, float]) -> np.ndarray:
     """(n, 4) of the SITL's own POS records: vehicle seconds, then east, north, height above
     home (m) in the local frame around ``origin`` (lat, lon, alt)."""
     import pymap3d
-    from pymavlink import DFReader
 
-    rows: list[tuple[float, float, float, float]] = []
-    for path in sitl.logs():
-        log = DFReader.DFReader_binary(str(path), zero_time_base=True)
-        while True:
-            msg = log.recv_match(type="POS")
-            if msg is None:
-                break
-            if msg.Lat == 0 and msg.Lng == 0:
-                continue
-            rows.append((msg.TimeUS * 1e-6, msg.Lat, msg.Lng, msg.RelHomeAlt))
+    rows = [
+        (msg.TimeUS * 1e-6, msg.Lat, msg.Lng, msg.RelHomeAlt)
+        for msg in sitl.records("POS")
+        if (msg.Lat, msg.Lng) != (0, 0)
+    ]
     if not rows:
         return np.zeros((0, 4))
     t, lat, lon, rel = (np.array(c) for c in zip(*rows, strict=True))
@@ -234,14 +230,4 @@ def track_enu(sitl: ArduSitl, origin: tuple[float, float, float]) -> np.ndarray:
 
 def mode_changes(sitl: ArduSitl) -> list[tuple[float, int]]:
     """(vehicle seconds, mode number) of every MODE record."""
-    from pymavlink import DFReader
-
-    out: list[tuple[float, int]] = []
-    for path in sitl.logs():
-        log = DFReader.DFReader_binary(str(path), zero_time_base=True)
-        while True:
-            msg = log.recv_match(type="MODE")
-            if msg is None:
-                break
-            out.append((msg.TimeUS * 1e-6, int(msg.ModeNum)))
-    return out
+    return [(msg.TimeUS * 1e-6, int(msg.ModeNum)) for msg in sitl.records("MODE")]
