@@ -27,11 +27,14 @@ import pymap3d  # type: ignore[import-untyped]  # ships no type hints
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim_vehicle._arrays import FloatArray
+from sim_vehicle.fence import SET_CONFIRMED_AS_REAL32, Geofence
+from sim_vehicle.mission_protocol import MISSION_MESSAGES, MissionStore
 
 __all__ = [
     "ARDUCOPTER_MODES",
     "DEFAULT_RATES",
     "MODES",
+    "PROFILES",
     "PX4_MODES",
     "Autopilot",
     "AutopilotConfig",
@@ -130,17 +133,22 @@ class ModeInfo:
     custom_mode: int
     behaviour: Behaviour
     armable: bool = True
+    needs_position: bool = False
+    """The mode flies on a position estimate (ArduCopter's ``requires_GPS``): arming in it
+    waits for one, as do its pre-arm checks."""
+    pilot: bool = False
+    """The pilot's throttle stick sets the climb rate (ArduCopter LOITER, POSHOLD)."""
 
 
 ARDUCOPTER_MODES = (
     ModeInfo("STABILIZE", 0, Behaviour.HOLD),
-    ModeInfo("GUIDED", 4, Behaviour.GUIDED),
-    ModeInfo("LOITER", 5, Behaviour.HOLD),
-    ModeInfo("RTL", 6, Behaviour.RTL, armable=False),
+    ModeInfo("GUIDED", 4, Behaviour.GUIDED, needs_position=True),
+    ModeInfo("LOITER", 5, Behaviour.HOLD, needs_position=True, pilot=True),
+    ModeInfo("RTL", 6, Behaviour.RTL, armable=False, needs_position=True),
     ModeInfo("LAND", 9, Behaviour.LAND, armable=False),
-    ModeInfo("POSHOLD", 16, Behaviour.HOLD),
+    ModeInfo("POSHOLD", 16, Behaviour.HOLD, needs_position=True, pilot=True),
     # MAVSDK 4.1's offboard.stop() asks an ArduCopter for BRAKE (seen on the wire here).
-    ModeInfo("BRAKE", 17, Behaviour.HOLD, armable=False),
+    ModeInfo("BRAKE", 17, Behaviour.HOLD, armable=False, needs_position=True),
 )
 PX4_MODES = (
     ModeInfo("MANUAL", px4_custom_mode(PX4_MANUAL), Behaviour.HOLD),
@@ -190,10 +198,12 @@ def default_parameters(flavour: Flavour, system_id: int) -> dict[str, tuple[floa
             "PILOT_SPEED_UP": (250, INT16),
             "LAND_SPEED": (50, INT16),
             "RTL_ALT": (1500, INT32),
+            **ARDUCOPTER_MOTION_PARAMS,
             "FENCE_ENABLE": (0, INT8),
             "FENCE_TYPE": (7, INT8),
             "FENCE_ACTION": (1, INT8),
             "FENCE_ALT_MAX": (100.0, REAL32),
+            "FENCE_ALT_MIN": (-10.0, REAL32),
             "FENCE_RADIUS": (300.0, REAL32),
             "FENCE_MARGIN": (2.0, REAL32),
             "BATT_CAPACITY": (3300, INT32),
@@ -221,6 +231,24 @@ def default_parameters(flavour: Flavour, system_id: int) -> dict[str, tuple[floa
     }
 
 
+ARDUCOPTER_MOTION_PARAMS: dict[str, tuple[float, int]] = {
+    "WPNAV_ACCEL_Z": (100.0, REAL32),
+    "PSC_JERK_XY": (5.0, REAL32),
+    "PSC_JERK_Z": (5.0, REAL32),
+    "PILOT_SPEED_DN": (0, INT16),
+    "PILOT_ACCEL_Z": (250, INT16),
+    "LAND_SPEED_HIGH": (0, INT16),
+    "LAND_ALT_LOW": (1000, INT16),
+    "RTL_SPEED": (0, INT16),
+    "RTL_LOIT_TIME": (5000, INT32),
+    "RC_OVERRIDE_TIME": (3.0, REAL32),
+    "THR_DZ": (100, INT16),
+}
+"""ArduCopter's limits of its own motion (cm, cm/s, cm/s², m/s³, ms, s, µs as ArduPilot
+keeps them): acceleration and jerk of the position controller, descent speeds, the RTL's
+loiter over home, the RC override's timeout and the throttle dead zone."""
+
+
 # Message ids the telemetry generator can stream, and the default rates (Hz) per flavour.
 # ArduPilot's default stream rates are 0: only HEARTBEAT until a client asks (MAVLINK_NOTES).
 STREAMABLE = (
@@ -246,7 +274,9 @@ NEEDS_POSITION = frozenset(
         MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     }
 )
-"""Not sent, and not given on request, before the position estimate is good."""
+"""Sent, and given on request, only once the vehicle has them (``Autopilot._available``)."""
+BOOT_MESSAGES = frozenset({MAV.MAVLINK_MSG_ID_HEARTBEAT, MAV.MAVLINK_MSG_ID_TIMESYNC})
+"""What streams before ``telemetry_delay``, as the SITL sends before its scheduler runs."""
 DEFAULT_RATES: dict[Flavour, dict[int, float]] = {
     # ArduPilot asks its links for TIMESYNC every 10 s, streams asked for or not.
     "ardupilot": {MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0, MAV.MAVLINK_MSG_ID_TIMESYNC: 0.1},
@@ -299,6 +329,23 @@ ARDUPILOT_STREAM_PARAMS: dict[str, tuple[int, int]] = {
 }
 """Parameter name -> (channel, REQUEST_DATA_STREAM stream id)."""
 
+SPOOL_UP_S = 2.25
+"""ArduCopter: seconds from arming until a takeoff's throttle ramp may begin (measured on
+the SITL: lift-off 4.1 s after arming when the takeoff comes at once)..."""
+TAKEOFF_RAMP_S = 1.2
+"""... and seconds of throttle ramp on the ground before the climb (SITL: 0.2 m up 1.8 s
+after a late takeoff command, of which ~0.6 s are the first climb)."""
+BRAKE_TAU = 1.6
+"""ArduCopter BRAKE's time constant, s: from 2 m/s the SITL was at 1.55, 1.05 and 0.51 m/s
+0.5, 1 and 2 s later and stopped 2.95 m on (a lag of 1.6 s: 1.46, 1.07, 0.57 m/s, 3.2 m)."""
+BRAKED = 0.02
+"""Horizontal m/s of the shaped command under which a brake has ended."""
+PILOT_STOPPED = 0.2
+"""Vertical m/s under which a centred throttle stick holds the altitude it stopped at."""
+LAND_DETECT_S = 1.0
+"""ArduCopter: seconds on the ground before the land detector says landed..."""
+LAND_DISARM_S = 2.0
+"""... and seconds from then until it disarms (SITL: ~3 s from touchdown to disarmed)."""
 ON_GROUND_TOLERANCE = 0.02
 """Height above the ground (m) under which the land detector says landed..."""
 TOUCHDOWN_SPEED = 0.1
@@ -336,23 +383,55 @@ class AutopilotConfig:
     max_accel: float = 3.0
     """The world's acceleration limit (mission safety.max_accel), m/s²: where holds brake."""
     gps_delay: float = 0.0
-    """Vehicle seconds from boot to a 3D GPS fix (ArduCopter SITL here: about 10 s)."""
+    """Vehicle seconds from boot to a 3D GPS fix (ArduCopter SITL: 10 s). Before it
+    GPS_RAW_INT has no fix, and ArduPilot's GLOBAL_POSITION_INT is at lat = lon = 0."""
     ekf_delay: float = 0.0
-    """Vehicle seconds from boot until the position estimate is good (at least
-    ``gps_delay``; ArduCopter SITL here: pre-arm healthy ~24 s, EKF on GPS ~41 s). Until
-    then no position messages, no home, and arming is refused."""
+    """Vehicle seconds from boot until the position estimate is good: the EKF uses the GPS
+    (at least ``gps_delay``; ArduCopter SITL: 41.5 s). Before it no LOCAL_POSITION_NED,
+    arming in a mode that needs a position is refused, and PX4 sends no position at all."""
+    home_delay: float | None = None
+    """Vehicle seconds from boot to home and the EKF origin (ArduCopter SITL: 20 s);
+    None: at ``ekf_delay`` (or ``gps_delay`` if later). PX4 sets both with the estimate."""
+    prearm_delay: float | None = None
+    """Vehicle seconds from boot until the sensor pre-arm checks pass, so that a mode that
+    needs no position (STABILIZE) may arm (ArduCopter SITL: 23.5 s); None: with home."""
+    telemetry_delay: float = 0.0
+    """Vehicle seconds from boot until requested streams flow (ArduCopter SITL: 2.5 s);
+    HEARTBEAT and command replies come at once."""
+    rc_throttle: int = 1500
+    """The pilot's throttle stick, µs, where no RC_CHANNELS_OVERRIDE holds it: 1500
+    (centred) hovers in LOITER; ArduPilot SITL's simulated RC sits at 1000, so LOITER
+    descends there (profile ``arducopter-sitl``)."""
     boot_unix_time: float | None = None
     """Wall-clock (UNIX) seconds at boot for SYSTEM_TIME; None: the time of construction."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
             raise ValueError(f"system_id: expected 1..255, got {self.system_id}")
-        for name in ("gps_delay", "ekf_delay"):
+        for name in ("gps_delay", "ekf_delay", "home_delay", "prearm_delay", "telemetry_delay"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
+            if value is not None and not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: expected seconds >= 0, got {value}")
+        if not 800 <= self.rc_throttle <= 2200:
+            raise ValueError(f"rc_throttle: expected 800..2200 µs, got {self.rc_throttle}")
         if self.flavour not in MODES:
             raise ValueError(f"flavour: expected px4 or ardupilot, got {self.flavour!r}")
+
+
+PROFILES: dict[str, dict[str, float]] = {
+    "instant": {},
+    "arducopter-sitl": {
+        "telemetry_delay": 2.5,
+        "gps_delay": 10.0,
+        "home_delay": 20.0,
+        "prearm_delay": 23.5,
+        "ekf_delay": 41.5,
+        "rc_throttle": 1000,
+    },
+}
+"""Named start-ups: ``AutopilotConfig`` fields by profile. ``arducopter-sitl`` is the
+ArduCopter 4.7 SITL's cold start as measured (docs/sim_vehicle.md, "Conformance with
+ArduCopter SITL"), with its simulated RC's throttle at 1000; ``instant`` is the default."""
 
 
 @dataclass
@@ -394,6 +473,9 @@ class Autopilot:
         self.armed = False
         self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
         self.home_enu = np.asarray(config.home_enu, dtype=np.float64)
+        self.origin_enu = self.home_enu.copy()
+        """The EKF origin: where LOCAL_POSITION_NED counts from. It stays where the vehicle
+        booted; ArduCopter moves home (not the origin) to where it arms."""
         self.pos_enu: FloatArray = self.home_enu.copy()
         self._pos_lla: tuple[float, float, float] | None = None
         self.vel_enu: FloatArray = np.zeros(3)
@@ -415,13 +497,31 @@ class Autopilot:
         self._last_setpoint_time = -math.inf
         self._armed_time = 0.0
         self._landed_time: float | None = None
+        self._touchdown_time: float | None = None
         self._flew = False
+        self._takeoff_time = 0.0
+        self._rtl_up = float(self.home_enu[2])
+        self._rtl_loiter_end: float | None = None
+        self._rc_throttle = config.rc_throttle
+        self._rc_time = -math.inf
+        self._prearm_report_time = -math.inf
+        self._prearm_passed = False
+        self._boot_texts_due = self._boot_texts(config)
+        self._pilot_moving = False
+        self._braking = False
+        """ArduCopter entered a hold mode moving: it brakes to a stop, then holds there."""
+        self._command_enu: FloatArray = np.zeros(3)
+        self._command_acc_enu: FloatArray = np.zeros(3)
         self._outbox: list[Message] = []
         self._rates: dict[int, dict[int, float]] = {
             channel: dict(DEFAULT_RATES[self.flavour]) for channel in CHANNELS
         }
         """Per channel: message id -> Hz."""
-        self._next_due: dict[int, dict[int, float]] = {channel: {} for channel in CHANNELS}
+        # ArduPilot asks for TIMESYNC first 10 s after boot (then every 10 s), as the SITL.
+        first_due = {MAV.MAVLINK_MSG_ID_TIMESYNC: 10.0} if self.flavour == "ardupilot" else {}
+        self._next_due: dict[int, dict[int, float]] = {
+            channel: dict(first_due) for channel in CHANNELS
+        }
         self._channel = CHANNELS[0]
         """The channel of the message being handled."""
         self._home_sent = False
@@ -452,6 +552,8 @@ class Autopilot:
             MAV.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
         }
         self._replies: list[Message] = []
+        self.fence = Geofence(config.flavour, config.origin)
+        self.missions = MissionStore(self.mav, config.flavour, self.fence.load)
 
     def add_command(
         self, command: int, handler: Callable[[tuple[float, ...], Message], int]
@@ -482,8 +584,11 @@ class Autopilot:
         battery, no setpoints, not crashed; home and the EKF origin are announced again.
         Parameters and stream rates stay, as they would across a real reboot."""
         self.home_enu = np.asarray(home_enu, dtype=np.float64).copy()
+        self.origin_enu = self.home_enu.copy()
         self.pos_enu = self.home_enu.copy()
         self.vel_enu = np.zeros(3)
+        self._command_enu = np.zeros(3)
+        self._command_acc_enu = np.zeros(3)
         self._pos_lla = None
         self.ground_up = float(self.home_enu[2])
         self.armed = False
@@ -498,6 +603,7 @@ class Autopilot:
         self._setpoint_pos_enu = None
         self._last_setpoint_time = -math.inf
         self._landed_time = None
+        self._touchdown_time = None
         self._flew = False
         self._home_sent = False
         self.counters.resets += 1
@@ -522,20 +628,77 @@ class Autopilot:
 
     @property
     def position_ok(self) -> bool:
-        """The position estimate is good (GPS fixed and ``ekf_delay`` passed): position
-        messages and home go out, and the vehicle may arm."""
+        """The position estimate is good (GPS fixed and ``ekf_delay`` passed): local
+        position goes out, and the vehicle may arm in a mode that needs a position."""
         return self.gps_fixed and self.now >= self.config.ekf_delay
 
-    def _not_ready_text(self) -> str:
-        if self.flavour == "ardupilot":
-            return (
-                "PreArm: GPS 1: Bad fix" if not self.gps_fixed else "PreArm: Need Position Estimate"
-            )
-        return (
-            "Preflight Fail: GPS fix not found"
-            if not self.gps_fixed
-            else ("Preflight Fail: No valid position estimate")
-        )
+    @property
+    def _home_time(self) -> float:
+        config = self.config
+        if config.home_delay is not None:
+            return config.home_delay
+        return max(config.gps_delay, config.ekf_delay)
+
+    @property
+    def home_set(self) -> bool:
+        """Home and the EKF origin are known (``home_delay``; PX4: the estimate is good)."""
+        if self.flavour == "px4":
+            return self.position_ok
+        return self.now >= self._home_time
+
+    @property
+    def telemetry_started(self) -> bool:
+        return self.now >= self.config.telemetry_delay
+
+    def prearm_failures(self) -> list[str]:
+        """Why the vehicle may not arm in its mode now, one reason a line (empty: it may).
+
+        ArduCopter's sensor checks pass at ``prearm_delay``; a mode that needs a position
+        waits for home and then for the estimate, with the SITL's texts. PX4 waits for the
+        fix and the estimate in every mode. The SYS_STATUS pre-arm bit is set when empty."""
+        if self.flavour == "px4":
+            if not self.gps_fixed:
+                return ["GPS fix not found"]
+            return [] if self.position_ok else ["No valid position estimate"]
+        reasons = []
+        prearm = self.config.prearm_delay
+        if self.now < (self._home_time if prearm is None else prearm):
+            reasons.append("Gyros inconsistent")
+        if self.mode.needs_position:
+            if not self.home_set:
+                reasons.append("AHRS: waiting for home")
+            elif not self.position_ok:
+                reasons.append("Need Position Estimate")
+        return reasons
+
+    @staticmethod
+    def _boot_texts(config: AutopilotConfig) -> list[tuple[float, str]]:
+        """ArduCopter's start-up STATUSTEXTs, (when, text), for the delays that are set."""
+        if config.flavour != "ardupilot":
+            return []
+        texts = []
+        if config.gps_delay > 0:
+            texts.append((config.gps_delay, "GPS 1: detected u-blox"))
+        if config.home_delay is not None or config.ekf_delay > 0:
+            home = config.home_delay if config.home_delay is not None else config.ekf_delay
+            texts.append((max(home, config.gps_delay), "EKF3 IMU0 origin set"))
+        if config.ekf_delay > 0:
+            texts.append((max(config.ekf_delay, config.gps_delay), "EKF3 IMU0 is using GPS"))
+        return sorted(texts)
+
+    def _available(self, msg_id: int) -> bool:
+        """The vehicle has what ``msg_id`` reports now: ArduPilot sends GLOBAL_POSITION_INT
+        from the start (at lat = lon = 0 before the fix), home once it is set, local
+        position with the estimate; PX4 sends none of them before the estimate."""
+        if msg_id not in NEEDS_POSITION:
+            return True
+        if self.flavour == "px4":
+            return self.position_ok
+        if msg_id == MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            return True
+        if msg_id == MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return self.position_ok
+        return self.home_set
 
     @property
     def keeps_altitude_floor(self) -> bool:
@@ -592,6 +755,9 @@ class Autopilot:
     @property
     def _land_speed(self) -> float:
         if self.flavour == "ardupilot":
+            # Above LAND_ALT_LOW at LAND_SPEED_HIGH (0: WPNAV_SPEED_DN), then LAND_SPEED.
+            if self.height > self.param("LAND_ALT_LOW") / 100.0:
+                return (self.param("LAND_SPEED_HIGH") or self.param("WPNAV_SPEED_DN")) / 100.0
             return self.param("LAND_SPEED") / 100.0
         return self.param("MPC_LAND_SPEED")
 
@@ -637,6 +803,8 @@ class Autopilot:
             "PARAM_SET": self._on_param_set,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "TIMESYNC": self._on_timesync,
+            "RC_CHANNELS_OVERRIDE": self._on_rc_override,
+            **dict.fromkeys(MISSION_MESSAGES, self._on_mission),
         }.get(kind)
         if handler is None:
             if kind != "HEARTBEAT":
@@ -644,6 +812,9 @@ class Autopilot:
             return []
         handler(msg)
         return self._replies
+
+    def _on_mission(self, msg: Message) -> None:
+        self._replies.extend(self.missions.handle(msg))
 
     def _on_command_long(self, msg: Message) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4)
@@ -682,17 +853,31 @@ class Autopilot:
         if arm:
             if self.armed:
                 return MAV.MAV_RESULT_ACCEPTED
+            # A failed check: ArduPilot answers FAILED, PX4 TEMPORARILY_REJECTED (both
+            # measured or read in their sources, docs/sim_vehicle.md), so clients retry.
+            refused = (
+                MAV.MAV_RESULT_FAILED
+                if self.flavour == "ardupilot"
+                else MAV.MAV_RESULT_TEMPORARILY_REJECTED
+            )
             if self.crashed:
                 self._event(MAV.MAV_SEVERITY_CRITICAL, "PreArm: crashed, reset the vehicle")
-                return MAV.MAV_RESULT_DENIED
-            if not self.position_ok:
-                self._event(MAV.MAV_SEVERITY_CRITICAL, self._not_ready_text())
-                return MAV.MAV_RESULT_DENIED
+                return refused
+            reasons = self.prearm_failures()
+            if reasons:
+                prefix = "Arm: " if self.flavour == "ardupilot" else "Preflight Fail: "
+                for reason in reasons:
+                    self._event(MAV.MAV_SEVERITY_CRITICAL, prefix + reason)
+                return refused
             if self.landed_state != MAV.MAV_LANDED_STATE_ON_GROUND:
                 return MAV.MAV_RESULT_DENIED
+            fence_says = self.fence.prearm_failure(self.param, self.pos_enu, self.home_enu)
+            if fence_says is not None and not force:
+                self._event(MAV.MAV_SEVERITY_CRITICAL, fence_says)
+                return MAV.MAV_RESULT_FAILED
             if not self.mode.armable and not force:
-                self._event(MAV.MAV_SEVERITY_CRITICAL, f"Arm: mode {self.mode.name} not armable")
-                return MAV.MAV_RESULT_DENIED
+                self._event(MAV.MAV_SEVERITY_CRITICAL, "Arm: Mode not armable")
+                return refused
             self._arm()
             return MAV.MAV_RESULT_ACCEPTED
         if not self.armed:
@@ -728,6 +913,7 @@ class Autopilot:
         self._setpoint_vel_enu = None
         self._setpoint_pos_enu = None
         self.landed_state = MAV.MAV_LANDED_STATE_TAKEOFF
+        self._takeoff_time = self.now
         self._flew = True
         if self.flavour == "px4":
             self._switch(self._modes[_MODE_FOR["px4"]["takeoff"]])
@@ -752,6 +938,10 @@ class Autopilot:
     def _request_custom_mode(self, custom_mode: int) -> int:
         mode = self._by_custom.get(custom_mode)
         if mode is None:
+            if self.flavour == "ardupilot":
+                # As the SITL answers a mode number it does not have.
+                self._event(MAV.MAV_SEVERITY_WARNING, f"No such mode {custom_mode}")
+                return MAV.MAV_RESULT_FAILED
             self._event(MAV.MAV_SEVERITY_WARNING, f"Unknown mode {custom_mode}")
             return MAV.MAV_RESULT_DENIED
         return self._request_mode(mode)
@@ -776,18 +966,27 @@ class Autopilot:
         if interval_us < 0:
             rates[msg_id] = 0.0
         elif interval_us == 0:
-            rates[msg_id] = DEFAULT_RATES[self.flavour].get(msg_id, 0.0)
+            rates[msg_id] = self._default_rate(self._channel, msg_id)
         else:
             rates[msg_id] = 1e6 / interval_us
         self._next_due[self._channel].pop(msg_id, None)
         return MAV.MAV_RESULT_ACCEPTED
+
+    def _default_rate(self, channel: int, msg_id: int) -> float:
+        """What SET_MESSAGE_INTERVAL 0 goes back to: ArduPilot's stream rate of the
+        channel's MAVn_* parameter for a message in a stream, else the flavour's default."""
+        if self.flavour == "ardupilot":
+            for name, (param_channel, stream) in ARDUPILOT_STREAM_PARAMS.items():
+                if param_channel == channel and msg_id in DATA_STREAMS[stream]:
+                    return max(0.0, float(self.param(name)))
+        return DEFAULT_RATES[self.flavour].get(msg_id, 0.0)
 
     def _cmd_request_message(self, params: tuple[float, ...], msg: Message) -> int:
         msg_id = _int_param(params[0], -1)
         builder = self._builders.get(msg_id)
         if builder is None:
             return MAV.MAV_RESULT_DENIED
-        if msg_id in NEEDS_POSITION and not self.position_ok:
+        if not self._available(msg_id):
             return MAV.MAV_RESULT_FAILED  # no home or position yet, as both autopilots say
         self._replies.append(builder())
         return MAV.MAV_RESULT_ACCEPTED
@@ -797,7 +996,7 @@ class Autopilot:
         return MAV.MAV_RESULT_ACCEPTED
 
     def _cmd_get_home_position(self, params: tuple[float, ...], msg: Message) -> int:
-        if not self.position_ok:
+        if not self.home_set:
             return MAV.MAV_RESULT_FAILED
         self._replies.append(self._home_position())
         return MAV.MAV_RESULT_ACCEPTED
@@ -823,6 +1022,18 @@ class Autopilot:
             self._next_due[channel].pop(msg_id, None)
 
     # -------------------------------------------------------------- parameters in
+
+    def _on_rc_override(self, msg: Message) -> None:
+        # ArduPilot takes RC overrides from its ground station's system id only; 0 hands the
+        # channel back to the RC, UINT16_MAX leaves it as it is (MAVLink).
+        if self.flavour != "ardupilot" or msg.get_srcSystem() != self.param("MAV_GCS_SYSID"):
+            return
+        throttle = msg.chan3_raw
+        if throttle == 0:
+            self._rc_time = -math.inf
+        elif throttle != 0xFFFF:
+            self._rc_throttle = int(throttle)
+            self._rc_time = self.now
 
     def _on_timesync(self, msg: Message) -> None:
         # A request (tc1 = 0) is answered with this vehicle's clock in ns and the asker's
@@ -852,7 +1063,10 @@ class Autopilot:
         if self.flavour == "ardupilot" and name in ARDUPILOT_STREAM_PARAMS:
             self._set_stream_rate(*ARDUPILOT_STREAM_PARAMS[name], max(0.0, value))
         # A PARAM_VALUE confirms the new value on every link, as both autopilots do.
-        self._outbox.append(self._param_value(name))
+        confirm = self._param_value(name)
+        if self.flavour == "ardupilot" and name in SET_CONFIRMED_AS_REAL32:
+            confirm.param_type = REAL32  # as the SITL does (sim_vehicle.fence)
+        self._outbox.append(confirm)
 
     # ---------------------------------------------------------------- setpoints
 
@@ -869,7 +1083,7 @@ class Autopilot:
             return
         position = None
         if mask & IGNORE_POSITION != IGNORE_POSITION:
-            base = self.pos_enu if frame != MAV.MAV_FRAME_LOCAL_NED else self.home_enu
+            base = self.pos_enu if frame != MAV.MAV_FRAME_LOCAL_NED else self.origin_enu
             position = base + ned_to_enu(pos_ned)
         self._take_setpoint(mask, position, ned_to_enu(vel_ned), msg.yaw)
 
@@ -909,6 +1123,10 @@ class Autopilot:
         self._last_setpoint_time = self.now
         self._setpoint_pos_enu = position
         self._setpoint_vel_enu = None if position is not None else vel_enu
+        if self.flavour == "ardupilot" and self.landed_state == MAV.MAV_LANDED_STATE_TAKEOFF:
+            # ArduCopter flies a GUIDED setpoint at once, in the middle of a NAV_TAKEOFF
+            # climb too (measured: docs/sim_vehicle.md, Conformance); the takeoff is over.
+            self._end_takeoff()
         if not mask & IGNORE_YAW and math.isfinite(yaw):
             self.yaw = float(yaw)
 
@@ -917,11 +1135,41 @@ class Autopilot:
 
     # ------------------------------------------------------------ state machine
 
+    def _flies_takeoff(self, mode: ModeInfo) -> bool:
+        """The mode carries a NAV_TAKEOFF climb on: PX4's AUTO.TAKEOFF, ArduCopter's
+        GUIDED (until its first setpoint)."""
+        takeoff = Behaviour.GUIDED if self.flavour == "ardupilot" else Behaviour.TAKEOFF
+        return mode.behaviour is takeoff
+
+    def _end_takeoff(self) -> None:
+        """A climb cut short (a setpoint, another mode): in the air where it is, or still
+        on the ground if it had not lifted off."""
+        airborne = self.height > ON_GROUND_TOLERANCE
+        self.landed_state = (
+            MAV.MAV_LANDED_STATE_IN_AIR if airborne else MAV.MAV_LANDED_STATE_ON_GROUND
+        )
+        self._hold_enu = self._stopping_point()
+
     def _switch(self, mode: ModeInfo) -> None:
         if mode == self.mode:
             return
         self.mode = mode
         self._hold_enu = self._stopping_point()
+        if self.landed_state == MAV.MAV_LANDED_STATE_TAKEOFF and not self._flies_takeoff(mode):
+            # PX4 leaves AUTO.TAKEOFF for OFFBOARD (or a hold) at once, mid-climb.
+            self._end_takeoff()
+        self._braking = self.flavour == "ardupilot" and mode.behaviour is Behaviour.HOLD
+        if self.flavour == "ardupilot" and mode.name == "BRAKE":
+            # BRAKE slows down as a first-order lag (measured on the SITL, docs/sim_vehicle.md):
+            # it holds a point one time constant of its speed ahead, at gain 1 / BRAKE_TAU.
+            self._braking = False
+            self._hold_enu[:2] = self.pos_enu[:2] + self.vel_enu[:2] * BRAKE_TAU
+        if mode.behaviour is Behaviour.RTL:
+            self._rtl_loiter_end = None
+            self._rtl_up = float(self.pos_enu[2])
+            if self.flavour == "ardupilot":
+                rtl_height = min(self.param("RTL_ALT") / 100.0, self.config.max_altitude)
+                self._rtl_up = max(self._rtl_up, float(self.home_enu[2]) + rtl_height)
         if (
             mode.behaviour is Behaviour.TAKEOFF
             and self.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND
@@ -939,15 +1187,23 @@ class Autopilot:
         self._armed_time = self.now
         self._flew = False
         self._landed_time = None
+        self._touchdown_time = None
         self._hold_enu = self.pos_enu.copy()
-        self._event(MAV.MAV_SEVERITY_INFO, "Armed")
+        if self.flavour == "ardupilot":
+            # ArduCopter sets home where it arms and announces it (the EKF origin stays).
+            self.home_enu = self.pos_enu.copy()
+            self._event(MAV.MAV_SEVERITY_INFO, "Arming motors")
+            self._outbox.append(self._home_position())
+        else:
+            self._event(MAV.MAV_SEVERITY_INFO, "Armed")
         self._outbox.append(self.heartbeat())
 
     def _disarm(self, why: str) -> None:
         self.armed = False
         self._setpoint_vel_enu = None
         self._setpoint_pos_enu = None
-        self._event(MAV.MAV_SEVERITY_INFO, f"Disarmed ({why})")
+        text = "Disarming motors" if self.flavour == "ardupilot" else f"Disarmed ({why})"
+        self._event(MAV.MAV_SEVERITY_INFO, text)
         self._outbox.append(self.heartbeat())
 
     def update(
@@ -980,7 +1236,9 @@ class Autopilot:
                 self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
                 self._landed_time = now
         elif state == MAV.MAV_LANDED_STATE_TAKEOFF:
-            if self.pos_enu[2] >= self._takeoff_up - ARRIVED_TOLERANCE:
+            if not self._flies_takeoff(self.mode):
+                self._end_takeoff()
+            elif self.pos_enu[2] >= self._takeoff_up - ARRIVED_TOLERANCE:
                 self.landed_state = MAV.MAV_LANDED_STATE_IN_AIR
                 self._event(MAV.MAV_SEVERITY_INFO, "Takeoff complete")
                 if self.flavour == "px4" and self.mode.behaviour is Behaviour.TAKEOFF:
@@ -990,15 +1248,27 @@ class Autopilot:
             self.landed_state = MAV.MAV_LANDED_STATE_LANDING
         elif state == MAV.MAV_LANDED_STATE_IN_AIR and self.mode.behaviour is Behaviour.RTL:
             offset = self.home_enu[:2] - self.pos_enu[:2]
+            stopped = float(np.hypot(*self.vel_enu[:2])) < PILOT_STOPPED
             if float(np.hypot(*offset)) <= RTL_HOME_RADIUS:
                 self._hold_enu = np.array([*self.home_enu[:2], self.pos_enu[2]])
-                self.landed_state = MAV.MAV_LANDED_STATE_LANDING
+                if self._rtl_loiter_end is None and stopped:
+                    # ArduCopter waits RTL_LOIT_TIME over home before it descends.
+                    ardupilot = self.flavour == "ardupilot"
+                    loiter = self.param("RTL_LOIT_TIME") / 1000.0 if ardupilot else 0.0
+                    self._rtl_loiter_end = now + loiter
+                if self._rtl_loiter_end is not None and now >= self._rtl_loiter_end:
+                    self.landed_state = MAV.MAV_LANDED_STATE_LANDING
         elif state == MAV.MAV_LANDED_STATE_IN_AIR and near_ground and self.vel_enu[2] <= 0:
             self.landed_state = MAV.MAV_LANDED_STATE_LANDING
         elif state == MAV.MAV_LANDED_STATE_LANDING and touched_down:
-            self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
-            self._landed_time = now
-            self._event(MAV.MAV_SEVERITY_INFO, "Landed")
+            if self._touchdown_time is None:
+                self._touchdown_time = now
+            # ArduCopter's land detector wants a second on the ground (PX4 here: at once).
+            detect = LAND_DETECT_S if self.flavour == "ardupilot" else 0.0
+            if now - self._touchdown_time >= detect:
+                self.landed_state = MAV.MAV_LANDED_STATE_ON_GROUND
+                self._landed_time = now
+                self._event(MAV.MAV_SEVERITY_INFO, "Landed")
         elif (
             state == MAV.MAV_LANDED_STATE_ON_GROUND
             and self.armed
@@ -1007,8 +1277,47 @@ class Autopilot:
         ):
             self.landed_state = MAV.MAV_LANDED_STATE_IN_AIR
             self._flew = True
+        if self.landed_state != MAV.MAV_LANDED_STATE_LANDING:
+            self._touchdown_time = None
+        flying = self.armed and self.landed_state == MAV.MAV_LANDED_STATE_IN_AIR
+        # The throttle stick moves the held altitude; centred, the climb brakes to a stop
+        # and the altitude where it stopped is held (it does not fly back).
+        self._pilot_moving = (
+            flying
+            and self.mode.pilot
+            and (self._pilot_climb() != 0.0 or abs(float(self.vel_enu[2])) > PILOT_STOPPED)
+        )
+        if self._pilot_moving:
+            self._hold_enu[2] = self.pos_enu[2]
+        if self._braking:
+            # Until the shaped command has come to rest, so that the hold does not pull back.
+            if float(np.hypot(*self._command_enu[:2])) < BRAKED:
+                self._braking = False
+            self._hold_enu[:2] = self.pos_enu[:2]
         self._check_timeouts()
         self._auto_disarm()
+        self._boot_events()
+        self._command_enu = self._shape(self._velocity_target(), dt)
+        self._check_fence()
+
+    def _check_fence(self) -> None:
+        """The autopilot's own geofence (sim_vehicle.fence): its texts and breach action."""
+        response = self.fence.check(
+            self.now,
+            self.param,
+            self.pos_enu,
+            self.home_enu,
+            armed=self.armed,
+            on_ground=self.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND,
+            landing=self.mode.behaviour is Behaviour.LAND
+            or self.landed_state == MAV.MAV_LANDED_STATE_LANDING,
+        )
+        for severity, text in response.texts:
+            self._event(severity, text)
+        if response.mode is not None:
+            self._switch(self._modes[response.mode])
+        if response.disarm and self.armed:
+            self._disarm("geofence")
 
     def _check_timeouts(self) -> None:
         if self.mode.behaviour is not Behaviour.GUIDED or self._streaming():
@@ -1026,7 +1335,7 @@ class Autopilot:
         if not self.armed or self.landed_state != MAV.MAV_LANDED_STATE_ON_GROUND:
             return
         if self._flew and self._landed_time is not None:
-            delay = 0.0 if self.flavour == "ardupilot" else self.param("COM_DISARM_LAND")
+            delay = LAND_DISARM_S if self.flavour == "ardupilot" else self.param("COM_DISARM_LAND")
             if self.now - self._landed_time >= delay:
                 self._disarm("landed")
                 # ArduCopter stays in LAND/RTL (the client picks the next mode); here PX4
@@ -1045,7 +1354,20 @@ class Autopilot:
 
     @property
     def velocity_setpoint_enu(self) -> FloatArray:
-        """(3,) ENU m/s the vehicle's controllers ask of the physics now."""
+        """(3,) ENU m/s the vehicle's controllers ask for now, before ArduCopter's
+        acceleration and jerk limits (``velocity_command_enu`` is what the physics gets)."""
+        return self._velocity_target()
+
+    @property
+    def velocity_command_enu(self) -> FloatArray:
+        """(3,) ENU m/s for the physics: ArduCopter's setpoint shaped to its position
+        controller's acceleration and jerk limits (WPNAV_ACCEL, WPNAV_ACCEL_Z, PSC_JERK_*),
+        as of the last ``update``; PX4's setpoint as it is."""
+        if self.flavour == "ardupilot":
+            return self._command_enu.copy()
+        return self._velocity_target()
+
+    def _velocity_target(self) -> FloatArray:
         zero = np.zeros(3)
         if not self.armed:
             # Motors off: a vehicle in the air drops (at the world's limits).
@@ -1058,20 +1380,127 @@ class Autopilot:
         behaviour = self.mode.behaviour
         limit = self.horizontal_speed_limit
         if state == MAV.MAV_LANDED_STATE_TAKEOFF:
-            target = np.array([self._hold_enu[0], self._hold_enu[1], self._takeoff_up])
-            return _toward(self.pos_enu, target, limit, self._climb_speed)
+            return self._takeoff_velocity(limit)
         if behaviour is Behaviour.LAND or state == MAV.MAV_LANDED_STATE_LANDING:
-            hold = _toward(self.pos_enu, self._hold_enu, limit, self._land_speed)
+            hold = self._toward(self._hold_enu, limit, self._land_speed)
             return np.array([hold[0], hold[1], -self._land_speed])
         if behaviour is Behaviour.RTL:
-            home = np.array([self.home_enu[0], self.home_enu[1], self.pos_enu[2]])
-            return _toward(self.pos_enu, home, limit, self._climb_speed)
+            if self.flavour == "ardupilot" and self.pos_enu[2] < self._rtl_up - ARRIVED_TOLERANCE:
+                # ArduCopter climbs to RTL_ALT first, straight up, then flies home.
+                climb = np.array([self._hold_enu[0], self._hold_enu[1], self._rtl_up])
+                return self._toward(climb, limit, self._climb_speed)
+            home = np.array([self.home_enu[0], self.home_enu[1], self._rtl_up])
+            return self._toward(home, self._rtl_speed(limit), self._climb_speed)
         if behaviour is Behaviour.GUIDED:
             if self._setpoint_vel_enu is not None:
                 return _limit(self._setpoint_vel_enu, limit, self._climb_speed)
             if self._setpoint_pos_enu is not None:
-                return _toward(self.pos_enu, self._setpoint_pos_enu, limit, self._climb_speed)
-        return _toward(self.pos_enu, self._hold_enu, limit, self._climb_speed)
+                return self._toward(self._setpoint_pos_enu, limit, self._climb_speed)
+        hold = self._toward(self._hold_enu, limit, self._climb_speed)
+        if self._braking:
+            hold[:2] = 0.0
+        elif self.flavour == "ardupilot" and self.mode.name == "BRAKE":
+            hold[:2] = (self._hold_enu[:2] - self.pos_enu[:2]) / BRAKE_TAU
+        if self.mode.pilot and self._pilot_moving:
+            hold[2] = self._pilot_climb()
+        return hold
+
+    def _takeoff_velocity(self, limit: float) -> FloatArray:
+        """The NAV_TAKEOFF climb. ArduCopter stays on the ground while its motors spool up
+        after arming and its throttle ramps (measured: lift-off 4.1 s after arming, or
+        1.8 s after the command when armed long enough), then climbs toward the height
+        as any position target (``_toward``: 1.8 m/s at most on a 5 m takeoff, as
+        measured)."""
+        target = np.array([self._hold_enu[0], self._hold_enu[1], self._takeoff_up])
+        if self.flavour != "ardupilot":
+            return self._toward(target, limit, self._climb_speed)
+        lift_off = max(self._takeoff_time, self._armed_time + SPOOL_UP_S) + TAKEOFF_RAMP_S
+        if self.now < lift_off:
+            return np.zeros(3)
+        return self._toward(target, limit, self._climb_speed)
+
+    def _rtl_speed(self, limit: float) -> float:
+        if self.flavour == "ardupilot" and self.param("RTL_SPEED") > 0:
+            return min(limit, self.param("RTL_SPEED") / 100.0)
+        return limit
+
+    def _pilot_climb(self) -> float:
+        """ArduCopter's climb rate from the throttle stick in a pilot mode, m/s: the RC
+        override (from MAV_GCS_SYSID, for RC_OVERRIDE_TIME) or the RC's own stick."""
+        if self.flavour != "ardupilot":
+            return 0.0
+        fresh = self.now - self._rc_time <= self.param("RC_OVERRIDE_TIME")
+        throttle = self._rc_throttle if fresh else self.config.rc_throttle
+        dead = self.param("THR_DZ")
+        up = self.param("PILOT_SPEED_UP") / 100.0
+        down = (self.param("PILOT_SPEED_DN") or self.param("PILOT_SPEED_UP")) / 100.0
+        span = max(1.0, 500.0 - dead)
+        if throttle > 1500 + dead:
+            return min(up, (throttle - 1500 - dead) / span * up)
+        if throttle < 1500 - dead:
+            return -min(down, (1500 - dead - throttle) / span * down)
+        return 0.0
+
+    def _toward(self, target_enu: FloatArray, horizontal: float, vertical: float) -> FloatArray:
+        """Velocity toward a position: ArduCopter's square-root controller, which plans
+        with half its acceleration and jerk limits so that the jerk-limited velocity
+        (``_shape``) arrives without overshoot (AC_PosControl's shape_pos_vel_accel);
+        P = 1 near the target. PX4 here: P = 1."""
+        if self.flavour != "ardupilot":
+            return _toward(self.pos_enu, target_enu, horizontal, vertical)
+        error = target_enu - self.pos_enu
+        out = np.zeros(3)
+        distance = float(np.hypot(error[0], error[1]))
+        accel_xy, accel_z = self._accel_xy, self._accel_z
+        gain_xy = min(HOLD_GAIN, 0.5 * self.param("PSC_JERK_XY") / accel_xy)
+        gain_z = min(HOLD_GAIN, 0.5 * self.param("PSC_JERK_Z") / accel_z)
+        if distance > 0:
+            speed = _sqrt_controller(distance, gain_xy, 0.5 * accel_xy)
+            out[:2] = error[:2] * min(speed, horizontal) / distance
+        climb = _sqrt_controller(float(error[2]), gain_z, 0.5 * accel_z)
+        out[2] = float(np.clip(climb, -vertical, vertical))
+        return out
+
+    @property
+    def _accel_xy(self) -> float:
+        return min(self.param("WPNAV_ACCEL") / 100.0, self.config.max_accel)
+
+    @property
+    def _accel_z(self) -> float:
+        # The pilot's modes climb and sink at PILOT_ACCEL_Z, the autopilot's at WPNAV_ACCEL_Z.
+        name = "PILOT_ACCEL_Z" if self.mode.pilot else "WPNAV_ACCEL_Z"
+        return min(self.param(name) / 100.0, self.config.max_accel)
+
+    def _shape(self, target_enu: FloatArray, dt: float) -> FloatArray:
+        """ArduCopter's jerk-limited path from the last command to ``target_enu``: the
+        acceleration moves toward the square-root controller's demand at PSC_JERK_*,
+        within WPNAV_ACCEL (horizontal, as a vector) and WPNAV_ACCEL_Z (vertical)."""
+        if self.flavour != "ardupilot" or dt <= 0:
+            return self._command_enu
+        if not self.armed or self.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND:
+            self._command_acc_enu = np.zeros(3)
+            return target_enu.copy()
+        velocity = self._command_enu.copy()
+        accel = self._command_acc_enu.copy()
+        jerk_xy, jerk_z = self.param("PSC_JERK_XY"), self.param("PSC_JERK_Z")
+        accel_xy, accel_z = self._accel_xy, self._accel_z
+        error = target_enu[:2] - velocity[:2]
+        size = float(np.hypot(*error))
+        demand = np.zeros(2)
+        if size > 0:
+            wanted = _sqrt_controller(size, jerk_xy / accel_xy, jerk_xy)
+            demand = error / size * min(accel_xy, wanted)
+        change = demand - accel[:2]
+        change_size = float(np.hypot(*change))
+        if change_size > jerk_xy * dt:
+            change *= jerk_xy * dt / change_size
+        accel[:2] += change
+        wanted_z = _sqrt_controller(float(target_enu[2] - velocity[2]), jerk_z / accel_z, jerk_z)
+        demand_z = float(np.clip(wanted_z, -accel_z, accel_z))
+        accel[2] += float(np.clip(demand_z - accel[2], -jerk_z * dt, jerk_z * dt))
+        velocity += accel * dt
+        self._command_acc_enu = accel
+        return velocity
 
     def _guided_climb(self) -> bool:
         """PX4 OFFBOARD lifts off an armed vehicle whose setpoint climbs."""
@@ -1092,7 +1521,7 @@ class Autopilot:
         confirmed parameters), and home and the EKF origin once they are known."""
         self.now = now
         out, self._outbox = self._outbox, []
-        if not self._home_sent and self.position_ok:
+        if not self._home_sent and self.home_set:
             # ArduPilot and PX4 both announce home and the EKF origin once they have them.
             self._home_sent = True
             out += [self._home_position(), self._gps_global_origin()]
@@ -1102,10 +1531,12 @@ class Autopilot:
         """The telemetry due now on ``channel`` at its stream rates."""
         self.now = now
         out: list[Message] = []
-        ready = self.position_ok
+        started = self.telemetry_started
         next_due = self._next_due[channel]
         for msg_id, rate in self._rates[channel].items():
-            if rate <= 0 or (not ready and msg_id in NEEDS_POSITION):
+            if rate <= 0 or not self._available(msg_id):
+                continue
+            if not started and msg_id not in BOOT_MESSAGES:
                 continue
             when = next_due.get(msg_id, now)
             if now + 1e-9 >= when:
@@ -1113,6 +1544,19 @@ class Autopilot:
                 # Never fall behind by more than one period after a stall.
                 next_due[msg_id] = max(when + 1.0 / rate, now)
         return out
+
+    def _boot_events(self) -> None:
+        """ArduCopter's start-up texts when their time comes, and its pre-arm report: the
+        first reason the checks fail, every 30 s and whenever they begin to fail."""
+        while self._boot_texts_due and self.now >= self._boot_texts_due[0][0]:
+            self._event(MAV.MAV_SEVERITY_INFO, self._boot_texts_due.pop(0)[1])
+        if self.flavour != "ardupilot" or self.armed or not self.telemetry_started:
+            return
+        reasons = self.prearm_failures()
+        if reasons and (self._prearm_passed or self.now - self._prearm_report_time >= 30.0):
+            self._event(MAV.MAV_SEVERITY_CRITICAL, f"PreArm: {reasons[0]}")
+            self._prearm_report_time = self.now
+        self._prearm_passed = not reasons
 
     def _event(self, severity: int, text: str) -> None:
         self._outbox.append(self.mav.statustext_encode(severity, text[:50].encode()))
@@ -1160,8 +1604,10 @@ class Autopilot:
         health = SENSORS_PRESENT
         if not self.gps_fixed:
             health &= ~SENSOR_GPS
-        if not self.position_ok:
+        if not self.armed and self.prearm_failures():
             health &= ~SENSOR_PREARM
+        if self.fence.breaches:
+            health &= ~SENSOR_GEOFENCE
         voltage = BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self.battery
         current = 1500 if self.armed else 50  # cA
         return self.mav.sys_status_encode(
@@ -1212,11 +1658,14 @@ class Autopilot:
         return self.mav.attitude_encode(self._time_boot_ms(), 0.0, 0.0, _wrap(self.yaw), 0, 0, 0)
 
     def _local_position_ned(self) -> Message:
-        pos_ned = enu_to_ned(self.pos_enu - self.home_enu)
+        pos_ned = enu_to_ned(self.pos_enu - self.origin_enu)
         vel_ned = enu_to_ned(self.vel_enu)
         return self.mav.local_position_ned_encode(self._time_boot_ms(), *pos_ned, *vel_ned)
 
     def _global_position_int(self) -> Message:
+        if self.flavour == "ardupilot" and not self.gps_fixed:
+            # ArduPilot streams it from boot, at lat = lon = 0 until the GPS has a fix.
+            return self.mav.global_position_int_encode(self._time_boot_ms(), *[0] * 8)
         lat, lon, alt = self._position_lla()
         vel_ned = enu_to_ned(self.vel_enu)
         return self.mav.global_position_int_encode(
@@ -1246,7 +1695,7 @@ class Autopilot:
         )
 
     def _gps_global_origin(self) -> Message:
-        lat, lon, alt = self._geodetic(self.home_enu)
+        lat, lon, alt = self._geodetic(self.origin_enu)
         return self.mav.gps_global_origin_encode(
             round(lat * 1e7), round(lon * 1e7), round(alt * 1000), int(self.now * 1e6)
         )
@@ -1278,6 +1727,10 @@ class Autopilot:
             | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
             | MAV.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
             | MAV.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+            | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+            | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+            | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
         )
         if self.flavour == "px4":
             capabilities |= MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -1339,6 +1792,16 @@ def _limit(vel_enu: FloatArray, horizontal: float, vertical: float) -> FloatArra
         out[:2] *= horizontal / speed
     out[2] = float(np.clip(out[2], -vertical, vertical))
     return out
+
+
+def _sqrt_controller(error: float, gain: float, accel: float) -> float:
+    """ArduPilot's square-root controller: ``gain * error`` near zero; further out the
+    response that brakes to zero at ``accel`` exactly (sign of ``error``)."""
+    linear = accel / gain**2
+    size = abs(error)
+    if size <= linear:
+        return error * gain
+    return math.copysign(math.sqrt(2.0 * accel * (size - linear / 2.0)), error)
 
 
 def _toward(

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from missions import MissionError, load_mission
+from sim_vehicle.autopilot import PROFILES
 from sim_vehicle.mavlink import SIM_CMD_RESET, MavlinkServer, PortPlan
 
 
@@ -40,8 +41,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             payload_rate=args.payload_rate,
             signing_key=_read_key(args.signing_key) if args.signing_key else None,
+            profile=args.profile,
             gps_delay=args.gps_delay,
             ekf_delay=args.ekf_delay,
+            home_delay=args.home_delay,
+            prearm_delay=args.prearm_delay,
+            telemetry_delay=args.telemetry_delay,
+            rc_throttle=args.rc_throttle,
         )
         asyncio.run(_serve(server, args.duration))
     except (MissionError, ValueError, OSError) as exc:
@@ -122,17 +128,51 @@ def _parser() -> argparse.ArgumentParser:
         help="payload messages (gas, nearest object, neighbours) per second, 0 for none",
     )
     p.add_argument(
+        "--profile",
+        choices=tuple(PROFILES),
+        default="instant",
+        help="start-up: instant (ready at once, the default) or arducopter-sitl (boots as "
+        "the ArduCopter SITL was measured, its RC throttle at 1000); the delays override it",
+    )
+    p.add_argument(
         "--gps-delay",
         type=float,
-        default=0.0,
-        help="vehicle seconds to a GPS fix (ArduCopter SITL: ~10; default 0)",
+        default=None,
+        help="vehicle seconds to a GPS fix (ArduCopter SITL: 10; default 0)",
     )
     p.add_argument(
         "--ekf-delay",
         type=float,
-        default=0.0,
-        help="vehicle seconds to a good position estimate: no position, no home, no arming "
-        "before (ArduCopter SITL: ~24 to 41; default 0)",
+        default=None,
+        help="vehicle seconds to a good position estimate: no local position, no arming in "
+        "GUIDED before (ArduCopter SITL: 41.5; default 0)",
+    )
+    p.add_argument(
+        "--home-delay",
+        type=float,
+        default=None,
+        help="vehicle seconds to home and the EKF origin (ArduCopter SITL: 20; default: "
+        "with the position estimate)",
+    )
+    p.add_argument(
+        "--prearm-delay",
+        type=float,
+        default=None,
+        help="vehicle seconds until the sensor pre-arm checks pass (ArduCopter SITL: 23.5; "
+        "default: with home)",
+    )
+    p.add_argument(
+        "--telemetry-delay",
+        type=float,
+        default=None,
+        help="vehicle seconds until requested streams flow (ArduCopter SITL: 2.5; default 0)",
+    )
+    p.add_argument(
+        "--rc-throttle",
+        type=int,
+        default=None,
+        help="the RC's throttle stick in µs when no RC override holds it (default 1500: "
+        "LOITER hovers; ArduCopter SITL: 1000, LOITER descends)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the world (map, homes)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")

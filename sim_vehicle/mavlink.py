@@ -32,7 +32,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from missions import Mission
 from sim_vehicle import dynamics
 from sim_vehicle._arrays import BoolArray, FloatArray
-from sim_vehicle.autopilot import CHANNELS, Autopilot, AutopilotConfig, Flavour, Message
+from sim_vehicle.autopilot import (
+    CHANNELS,
+    PROFILES,
+    Autopilot,
+    AutopilotConfig,
+    Flavour,
+    Message,
+)
 from sim_vehicle.dynamics import PointMassState
 from sim_vehicle.payload import (
     GeodeticFrame,
@@ -465,11 +472,32 @@ class MavlinkServer:
         seed: int = 0,
         payload_rate: float = PAYLOAD_RATE,
         signing_key: bytes | None = None,
-        gps_delay: float = 0.0,
-        ekf_delay: float = 0.0,
+        profile: str = "instant",
+        gps_delay: float | None = None,
+        ekf_delay: float | None = None,
+        home_delay: float | None = None,
+        prearm_delay: float | None = None,
+        telemetry_delay: float | None = None,
+        rc_throttle: int | None = None,
     ) -> None:
-        """``gps_delay`` and ``ekf_delay``: vehicle seconds from boot to a GPS fix and to
-        a good position estimate (``AutopilotConfig``); 0 (the default) is ready at once."""
+        """``profile`` names a start-up (``PROFILES``: ``instant``, the default, is ready at
+        once; ``arducopter-sitl`` boots as the ArduCopter SITL does); the delays, vehicle
+        seconds from boot to a GPS fix, a good position estimate, home, passing sensor
+        checks and streaming, and the RC's throttle (``AutopilotConfig``) override it."""
+        if profile not in PROFILES:
+            raise ValueError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+        given = {
+            "gps_delay": gps_delay,
+            "ekf_delay": ekf_delay,
+            "home_delay": home_delay,
+            "prearm_delay": prearm_delay,
+            "telemetry_delay": telemetry_delay,
+            "rc_throttle": rc_throttle,
+        }
+        startup: dict[str, float] = {
+            **PROFILES[profile],
+            **{k: v for k, v in given.items() if v is not None},
+        }
         n = mission.swarm.n_uavs if n_vehicles is None else n_vehicles
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key: a MAVLink 2 key is 32 bytes, got {len(signing_key)}")
@@ -502,8 +530,12 @@ class MavlinkServer:
                 max_speed=mission.safety.max_speed,
                 max_altitude=mission.area.altitude.max,
                 max_accel=mission.safety.max_accel,
-                gps_delay=gps_delay,
-                ekf_delay=ekf_delay,
+                gps_delay=startup.get("gps_delay", 0.0),
+                ekf_delay=startup.get("ekf_delay", 0.0),
+                home_delay=startup.get("home_delay"),
+                prearm_delay=startup.get("prearm_delay"),
+                telemetry_delay=startup.get("telemetry_delay", 0.0),
+                rc_throttle=round(startup.get("rc_throttle", 1500)),
             )
             autopilot = Autopilot(config)
             if signing_key is not None:
@@ -733,7 +765,7 @@ class MavlinkServer:
         """One physics step: setpoints -> world -> autopilots -> telemetry on every link."""
         self._ticks += 1
         if dt > 0:
-            setpoints = np.stack([v.autopilot.velocity_setpoint_enu for v in self.vehicles])
+            setpoints = np.stack([v.autopilot.velocity_command_enu for v in self.vehicles])
             floor = np.array([v.autopilot.keeps_altitude_floor for v in self.vehicles])
             self.world.step(setpoints, dt, floor)
             self.now += dt

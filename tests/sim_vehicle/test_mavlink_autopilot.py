@@ -16,7 +16,7 @@ import pymap3d
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from sim_vehicle.autopilot import Autopilot, AutopilotConfig, px4_custom_mode
+from sim_vehicle.autopilot import PROFILES, Autopilot, AutopilotConfig, px4_custom_mode
 
 ORIGIN = (36.3725, 127.3620, 60.0)
 DT = 0.02
@@ -85,7 +85,11 @@ def fly_up(bench: Bench, height: float = 5.0) -> None:
     assert bench.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     altitude = height if bench.ap.flavour == "ardupilot" else math.nan
     assert bench.command(mav.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, altitude) == mav.MAV_RESULT_ACCEPTED
-    bench.run(8.0)
+    # ArduCopter spools up for ~4 s after arming before it lifts off (docs/sim_vehicle.md).
+    for _ in range(30):
+        bench.run(0.5)
+        if bench.ap.landed_state == mav.MAV_LANDED_STATE_IN_AIR:
+            break
     assert bench.ap.landed_state == mav.MAV_LANDED_STATE_IN_AIR
 
 
@@ -158,7 +162,7 @@ def test_arming_is_acked_to_the_sender_and_sends_a_heartbeat_at_once() -> None:
     assert result == mav.MAV_RESULT_ACCEPTED
     (hb,) = bench.heartbeats(out)
     assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-    assert any(m.get_type() == "STATUSTEXT" and "Armed" in m.text for m in out)
+    assert any(m.get_type() == "STATUSTEXT" and m.text == "Arming motors" for m in out)
 
 
 def test_refused_commands_get_denied_or_temporarily_rejected() -> None:
@@ -267,9 +271,11 @@ def test_rtl_flies_home_and_lands() -> None:
     bench.run(2.0)
 
     result = bench.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
-    bench.run(30.0)
+    heights = [bench.run(1.0) and bench.pos[2] for _ in range(60)]
 
+    # ArduCopter climbs to RTL_ALT (15 m) first, waits RTL_LOIT_TIME over home, then lands.
     assert result == mav.MAV_RESULT_ACCEPTED
+    assert max(heights) == pytest.approx(15.0, abs=0.2)
     np.testing.assert_allclose(bench.pos, [3.0, -4.0, 0.0], atol=0.6)
     assert not bench.ap.armed
 
@@ -355,7 +361,7 @@ def test_command_int_is_handled_like_command_long() -> None:
     (ack,) = bench.send(
         bench.gcs.command_int_encode(1, 1, 6, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 3.0)
     )
-    bench.run(6.0)
+    bench.run(10.0)
 
     assert ack.result == mav.MAV_RESULT_ACCEPTED
     assert bench.pos[2] == pytest.approx(3.0, abs=0.15)
@@ -386,9 +392,130 @@ def test_ardupilot_stays_in_land_after_landing_and_refuses_to_arm_there() -> Non
     bench = Bench("ardupilot")
     fly_up(bench)
     bench.command(mav.MAV_CMD_NAV_LAND)
-    bench.run(12.0)
+    bench.run(16.0)  # 10 s down at LAND_SPEED, a second to detect it, 2 s to disarm
+    landed = not bench.ap.armed
 
     rearm = bench.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
-    assert bench.ap.mode.name == "LAND"
-    assert rearm == mav.MAV_RESULT_DENIED
+    assert landed and bench.ap.mode.name == "LAND"
+    assert rearm == mav.MAV_RESULT_FAILED  # "Arm: Mode not armable", as ArduPilot's arm checks
+
+
+# ------------------------------------------------ what the ArduCopter SITL does (issue 11)
+
+
+def sitl_booting() -> tuple[Autopilot, Bench]:
+    """A Bench whose autopilot boots as the measured ArduCopter SITL (PROFILES)."""
+    bench = Bench("ardupilot")
+    config = AutopilotConfig(
+        system_id=1, flavour="ardupilot", origin=ORIGIN, home_enu=(3.0, -4.0, 0.0),
+        **PROFILES["arducopter-sitl"],  # type: ignore[arg-type]  # rc_throttle is an int
+    )  # fmt: skip
+    bench.ap = Autopilot(config)
+    bench.ap.update(0.0, bench.pos, bench.vel, 0.0)
+    bench.sent = bench.ap.outbox(0.0)
+    return bench.ap, bench
+
+
+def test_the_sitl_profile_boots_as_the_sitl_was_measured() -> None:
+    ap, bench = sitl_booting()
+    bench.send(bench.gcs.request_data_stream_encode(1, 1, mav.MAV_DATA_STREAM_ALL, 4, 1))
+
+    silent = {m.get_type() for m in bench.run(2.4)}
+    zeros = [m for m in bench.run(7.4) if m.get_type() == "GLOBAL_POSITION_INT"]
+    bench.run(0.4)
+    fixed = [m for m in bench.run(9.9) if m.get_type() == "GLOBAL_POSITION_INT"]
+    home = [m for m in bench.sent if m.get_type() == "HOME_POSITION"]
+    stabilize_ok = bench.run(3.5) and ap.prearm_failures()
+    guided = bench.command(mav.MAV_CMD_DO_SET_MODE, 1, 4)
+    reasons = ap.prearm_failures()
+    refused = bench.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    bench.run(18.0)
+    accepted = bench.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    assert "GLOBAL_POSITION_INT" not in silent and "SYS_STATUS" not in silent
+    assert zeros and all(m.lat == m.lon == 0 for m in zeros)
+    assert fixed and all(m.lat != 0 for m in fixed)
+    assert len(home) == 1 and home[0].time_usec == pytest.approx(20e6, abs=0.05e6)
+    assert stabilize_ok == []  # the pre-arm bit is set in STABILIZE at 23.5 s ...
+    assert guided == mav.MAV_RESULT_ACCEPTED
+    assert reasons == ["Need Position Estimate"]  # ... and clear again in GUIDED
+    assert refused == mav.MAV_RESULT_FAILED
+    assert accepted == mav.MAV_RESULT_ACCEPTED and bench.now >= 41.5
+
+
+def test_ardupilot_flies_setpoints_in_the_middle_of_a_takeoff() -> None:
+    bench = Bench("ardupilot")
+    bench.command(mav.MAV_CMD_DO_SET_MODE, 1, 4)
+    bench.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    bench.command(mav.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, 5.0)
+    while bench.pos[2] < 2.0:
+        bench.run(0.02)
+
+    bench.velocity_ned(2.0, 1.0, 0.0)
+
+    np.testing.assert_allclose(bench.ap.velocity_setpoint_enu, [1.0, 2.0, 0.0])
+    assert bench.ap.landed_state == mav.MAV_LANDED_STATE_IN_AIR
+
+
+def test_px4_flies_offboard_setpoints_the_moment_it_leaves_auto_takeoff() -> None:
+    bench = Bench("px4")
+    bench.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    bench.command(mav.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7)
+    while bench.pos[2] < 1.0:
+        bench.run(0.02)
+
+    bench.velocity_ned(2.0, 1.0, 0.0)
+    offboard = bench.command(mav.MAV_CMD_DO_SET_MODE, 129, 6, 0)
+
+    assert offboard == mav.MAV_RESULT_ACCEPTED
+    np.testing.assert_allclose(bench.ap.velocity_setpoint_enu, [1.0, 2.0, 0.0])
+    assert bench.ap.landed_state == mav.MAV_LANDED_STATE_IN_AIR
+
+
+def test_ardupilot_loiter_follows_the_throttle_stick_and_its_rc_override() -> None:
+    ap, bench = sitl_booting()  # the SITL's RC: throttle at 1000
+    bench.run(42.0)
+    fly_up(bench)
+    bench.command(mav.MAV_CMD_DO_SET_MODE, 1, 5)
+    bench.run(0.1)
+
+    sinking = ap.velocity_setpoint_enu[2]
+    bench.send(bench.gcs.rc_channels_override_encode(1, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0))
+    bench.run(1.0)
+    held = ap.velocity_setpoint_enu[2]
+    bench.run(3.5)  # RC_OVERRIDE_TIME: the stick goes back to the RC's
+
+    assert sinking == pytest.approx(-2.5)  # PILOT_SPEED_DN 0: PILOT_SPEED_UP
+    assert abs(held) < 0.3
+    assert ap.velocity_setpoint_enu[2] == pytest.approx(-2.5)
+
+
+def test_ardupilot_interval_zero_goes_back_to_the_stream_parameter_rate() -> None:
+    bench = Bench("ardupilot")
+    bench.send(bench.gcs.param_set_encode(1, 1, b"MAV1_POSITION", 2.0, mav.MAV_PARAM_TYPE_INT16))
+    interval = mav.MAV_CMD_SET_MESSAGE_INTERVAL
+    bench.command(interval, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 100_000)
+    fast = [m.get_type() for m in bench.run(2.0)].count("GLOBAL_POSITION_INT")
+
+    bench.command(interval, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0)
+    back = [m.get_type() for m in bench.run(2.0)].count("GLOBAL_POSITION_INT")
+
+    assert 19 <= fast <= 21 and 3 <= back <= 5
+
+
+def test_ardupilot_shapes_its_velocity_command_to_its_acceleration_and_jerk() -> None:
+    bench = Bench("ardupilot")
+    fly_up(bench)
+    bench.velocity_ned(2.0, 0.0, 0.0)
+    commands = []
+    for _ in range(150):
+        bench.run(0.02)
+        commands.append(bench.ap.velocity_command_enu[1])
+        bench.velocity_ned(2.0, 0.0, 0.0)
+
+    rates = np.diff(commands) / 0.02
+    assert bench.ap.velocity_setpoint_enu[1] == 2.0  # asked at once, ...
+    assert max(rates) <= 2.5 + 1e-6  # ... flown at WPNAV_ACCEL at most, ...
+    assert np.all(np.diff(rates) / 0.02 <= 5.0 + 1e-6)  # ... and PSC_JERK_XY
+    assert commands[-1] == pytest.approx(2.0, abs=0.05)

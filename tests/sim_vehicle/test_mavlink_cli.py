@@ -13,7 +13,9 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from sim_vehicle.cli import main
+from missions import load_mission
+from sim_vehicle.cli import _parser, main
+from sim_vehicle.mavlink import MavlinkServer
 
 
 def free_tcp_port() -> int:
@@ -61,6 +63,8 @@ def test_module_prints_the_port_plan_and_serves_a_real_client() -> None:
         (["--mission", "quick", "-n", "2", "--udp-port", "14641"], "udp_client_base"),
         (["--mission", "quick", "--speedup", "0"], "speedup"),
         (["--mission", "quick", "--payload-rate", "-1"], "payload_rate"),
+        (["--mission", "quick", "--home-delay", "-1"], "home_delay"),
+        (["--mission", "quick", "--rc-throttle", "3000"], "rc_throttle"),
     ],
 )
 def test_errors_are_one_line_and_exit_2(
@@ -72,3 +76,15 @@ def test_errors_are_one_line_and_exit_2(
     assert status == 2
     assert err.startswith("sim-vehicle: error: ") and err.count("\n") == 1
     assert expected in err
+
+
+def test_the_sitl_profile_is_a_start_up_the_delays_override() -> None:
+    args = _parser().parse_args(["--mission", "quick", "--profile", "arducopter-sitl",
+                                 "--ekf-delay", "30"])  # fmt: skip
+    server = MavlinkServer(
+        load_mission("quick"), profile=args.profile, ekf_delay=args.ekf_delay, n_vehicles=1
+    )
+    config = server.autopilot(0).config
+
+    assert (config.gps_delay, config.home_delay, config.ekf_delay) == (10.0, 20.0, 30.0)
+    assert (config.prearm_delay, config.telemetry_delay, config.rc_throttle) == (23.5, 2.5, 1000)

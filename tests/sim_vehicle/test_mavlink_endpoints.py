@@ -119,7 +119,8 @@ def test_ardupilot_flight_over_tcp(mission: Any, running: list[MavlinkServer]) -
         coasting = gcs.wait(
             "LOCAL_POSITION_NED", lambda m: m.time_boot_ms > last_setpoint_ms + 2500
         )
-        stopped = gcs.wait("LOCAL_POSITION_NED", lambda m: m.time_boot_ms > last_setpoint_ms + 5000)
+        # Braking at WPNAV_ACCEL and PSC_JERK_XY takes ~2 s, as on the SITL.
+        stopped = gcs.wait("LOCAL_POSITION_NED", lambda m: m.time_boot_ms > last_setpoint_ms + 6000)
 
         # Assert: the commanded direction and speed; GUID_TIMEOUT (3 s) keeps it, then stops.
         vn, ve, vd = speed_over(moving, 1.5)

@@ -227,7 +227,7 @@ def test_hitting_a_tower_crashes_until_the_vehicle_is_reset(
         radius = server.mission.world.obstacles.radius + server.mission.swarm.uav_radius
         assert np.linalg.norm(pos[:2] - tower) == pytest.approx(radius, abs=0.15)
         assert pos[2] == pytest.approx(ground, abs=0.05)
-        assert refused == mav.MAV_RESULT_DENIED
+        assert refused == mav.MAV_RESULT_FAILED  # an ArduPilot arming check fails
         assert not server.world.active[0] and server.autopilot(0).counters.collisions == 1
 
         assert gcs.command(1, SIM_CMD_RESET, 1) == mav.MAV_RESULT_ACCEPTED
@@ -321,11 +321,11 @@ def test_sim_world_reset_follows_the_mission_map_schedule(mission: Any) -> None:
 # ------------------------------------------------------- start-up, time sync, system time
 
 
-def test_startup_delays_hold_back_position_home_and_arming(
+def test_startup_delays_hold_back_the_fix_home_and_arming(
     mission: Any, running: list[MavlinkServer]
 ) -> None:
-    # Prepare: GPS fix after 2 s and a good position estimate after 4 s of vehicle time,
-    # at speedup 10: 0.4 s of wall time before the vehicle may arm.
+    # Prepare: GPS fix after 2 s and a good position estimate (and with it home and the
+    # pre-arm checks) after 4 s of vehicle time, at speedup 10: 0.4 s of wall time.
     base = free_base(10, 1)
     server = MavlinkServer(
         mission,
@@ -345,31 +345,36 @@ def test_startup_delays_hold_back_position_home_and_arming(
 
         # Execute: watch the first 6 vehicle seconds, trying to arm early.
         early_gps = gcs.wait("GPS_RAW_INT")
+        early_position = gcs.wait("GLOBAL_POSITION_INT")
         early_status = gcs.wait("SYS_STATUS")
         assert gcs.command(1, mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
         refused = gcs.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        why = gcs.wait("STATUSTEXT", lambda m: m.text.startswith("PreArm"))
+        why = gcs.wait("STATUSTEXT", lambda m: m.text.startswith("Arm: "))
         home_early = gcs.command(1, mav.MAV_CMD_GET_HOME_POSITION)
         fixed = gcs.wait("GPS_RAW_INT", lambda m: m.fix_type == mav.GPS_FIX_TYPE_3D_FIX)
-        home = gcs.wait("HOME_POSITION")  # announced first, then the streams
-        first_position = gcs.wait("GLOBAL_POSITION_INT")
-        healthy = gcs.wait("SYS_STATUS")
+        first_fix = gcs.wait("GLOBAL_POSITION_INT", lambda m: m.lat != 0)
+        home = gcs.wait("HOME_POSITION")  # announced once it is set
+        local = gcs.wait("LOCAL_POSITION_NED")
+        healthy = gcs.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health & 0x10000000)
         armed = gcs.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
-        # Assert: no fix and no pre-arm health at first, arming refused with a reason, no
-        # home; the fix at 2 s; position and home only from 4 s; then it arms.
+        # Assert: as ArduPilot: positions at lat = lon = 0 before the fix, no pre-arm
+        # health, arming FAILED with a reason, no home; the fix at 2 s; home, local position
+        # and arming from 4 s.
         assert early_gps.fix_type == mav.GPS_FIX_TYPE_NO_FIX and early_gps.lat == 0
+        assert early_position.time_boot_ms < 2000 and early_position.lat == 0
         assert not early_status.onboard_control_sensors_health & 0x10000000
         assert not early_status.onboard_control_sensors_health & 0x20  # GPS
-        assert refused == mav.MAV_RESULT_DENIED and why.text.startswith("PreArm: ")
+        assert refused == mav.MAV_RESULT_FAILED
         assert home_early == mav.MAV_RESULT_FAILED
         assert 2000 <= fixed.time_usec / 1000 < 3000
-        assert first_position.time_boot_ms >= 4000
-        assert home is not None
-        assert healthy.onboard_control_sensors_health & 0x10000020 == 0x10000020
+        assert 2000 <= first_fix.time_boot_ms < 3000
+        assert home is not None and local.time_boot_ms >= 4000
+        assert healthy.onboard_control_sensors_health & 0x20
         assert armed == mav.MAV_RESULT_ACCEPTED
     finally:
         gcs.close()
+    assert why.text in ("Arm: Gyros inconsistent", "Arm: AHRS: waiting for home")
 
 
 def test_timesync_is_answered_and_system_time_streams(

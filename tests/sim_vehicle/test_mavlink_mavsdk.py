@@ -258,8 +258,9 @@ async def fly(
     )
 
 
-def check_cruise(flight: Flight, velocity_ne: tuple[float, float]) -> None:
-    """The vehicle moved in the commanded direction at the commanded speed, then stopped."""
+def check_cruise(flight: Flight, velocity_ne: tuple[float, float], flavour: str) -> None:
+    """The vehicle moved in the commanded direction at the commanded speed, then stopped
+    (PX4's hold) or slowed down (ArduCopter's BRAKE)."""
     vn, ve = velocity_ne
     speed = math.hypot(vn, ve)
     n, e, d = ned_between(flight.cruise_start, flight.cruise_end)
@@ -275,7 +276,13 @@ def check_cruise(flight: Flight, velocity_ne: tuple[float, float]) -> None:
     assert v.east_m_s == pytest.approx(ve, abs=0.1)
     assert abs(v.down_m_s) < 0.1
     held = flight.held_velocity
-    assert math.hypot(held.north_m_s, held.east_m_s) < 0.1
+    held_speed = math.hypot(held.north_m_s, held.east_m_s)
+    if flavour == "px4":
+        assert held_speed < 0.1
+    else:
+        # The ArduCopter SITL's BRAKE is a slow stop: from 2 m/s still 0.51 m/s 2 s later
+        # (docs/sim_vehicle.md, Conformance): a quarter of the speed, here a third at most.
+        assert held_speed < speed / 3
 
 
 def run(main: Callable[[], Awaitable[T]]) -> T:
@@ -303,7 +310,7 @@ def test_mavsdk_flies_one_vehicle(flavour: str, speed: float) -> None:
 
     assert flight.sysid == 1
     assert flight.start.relative_altitude_m == pytest.approx(0.0, abs=0.05)
-    check_cruise(flight, velocity)
+    check_cruise(flight, velocity, flavour)
     assert not autopilot.armed
     assert autopilot.height == pytest.approx(0.0, abs=0.06)
 
@@ -328,6 +335,6 @@ def test_mavsdk_flies_two_vehicles_at_once(flavour: str) -> None:
 
     assert [f.sysid for f in flights] == [1, 2]
     for flight, velocity in zip(flights, velocities, strict=True):
-        check_cruise(flight, velocity)
+        check_cruise(flight, velocity, flavour)
     (n0, e0), (n1, e1) = velocities
     assert abs(n0 * e1 - e0 * n1) > 0.5  # two directions, not one vehicle seen twice
