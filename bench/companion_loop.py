@@ -6,16 +6,23 @@ loopback, in this process) with the same trained checkpoint for the same vehicle
 side by side in one run:
 
 - ``fly``: the checkpoint, greedy, no learning;
-- ``learn``: the same, learning on board (``OnboardLearner``: a PPO update every
-  ``learning.horizon`` decisions on a worker thread);
-- ``ppo-busy``: no learning, but a thread runs PPO updates back to back on a synthetic
-  batch for the whole flight (the worst case for the control loop).
+- ``learn``: the same, learning on board with the real ``OnboardLearner``: a PPO update
+  every ``learning.horizon`` decisions (20: one every 4 wall seconds at speedup 5) in its
+  learner process, which also writes a checkpoint after each (issue 11 item 6; the update
+  ran on a thread of this interpreter before);
+- ``ppo-busy``: no learning, but a thread of this interpreter runs PPO updates back to back
+  on a synthetic batch for the whole flight (the worst case the GIL can make).
 
 Last, ``host``: how late a bare ``time.sleep(0.01)`` loop wakes with nothing else running,
 the floor the host puts under every jitter figure above.
 
 Decision latency: from the arrival of the position a decision used to its setpoint leaving
-(wall ms). Jitter: |interval - target| between streamed setpoints (wall ms, p99). The
+(wall ms). Jitter: |interval - target| between streamed setpoints (wall ms: p99, the
+largest, and how many intervals were over 10 ms off). A flight of 40 vehicle seconds
+streams 400 setpoints, so its p99 is the 4th-worst interval and one stall after an update
+may not show in it: the largest does. For ``learn``, the intervals that end while an update
+is out (from the batch leaving to the control loop taking the result in, plus two setpoint
+periods) are also counted apart: "during updates" (for ``ppo-busy``, every interval). The
 arrival test is switched off (arrival_concentration huge) so that every flight lasts the
 whole time.
 
@@ -24,15 +31,22 @@ GIL with the companion's threads: an upper bound for a companion whose autopilot
 machine. ``--sim process`` runs it as its own ``sim-vehicle`` process, as a SITL or a real
 flight controller would be; ``--sim thread,process`` flies both, side by side.
 
-    python bench/companion_loop.py [--seconds 60] [--speedup 5] [--sim thread,process] [--json]
+``--load N`` keeps N busy-looping processes running beside every flight and the host loop:
+the other work a companion computer does (and a host shared with other jobs), under which a
+thread that holds the GIL while the OS has it waiting for a core stalls every other thread.
+
+    python bench/companion_loop.py [--seconds 60] [--speedup 5] [--sim thread,process]
+        [--kinds fly,learn,ppo-busy] [--load 0] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -59,6 +73,38 @@ def _policy(mission: Mission) -> ActorCritic:
     policy = make_policy(mission, 1, int(meta["obs_dim"]), seed=0)
     policy.set_weights(0, weights)
     return policy
+
+
+class _TimedLearner(OnboardLearner):
+    """The real ``OnboardLearner``, noting (wall) when each update went out and when the
+    control loop took its result in: the spans whose setpoints the learner could delay."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.spans: list[tuple[float, float]] = []
+        self._since: float | None = None
+
+    def next_state(self, state: np.ndarray, *, collided: bool, arrived: bool) -> None:
+        was = self.updating
+        super().next_state(state, collided=collided, arrived=arrived)
+        if self.updating and not was:
+            self._since = time.monotonic()
+
+    def poll(self) -> None:
+        updates = self.updates
+        super().poll()
+        if self.updates > updates and self._since is not None:
+            self.spans.append((self._since, time.monotonic()))
+            self._since = None
+
+
+def _during(sent: np.ndarray, spans: list[tuple[float, float]], after_s: float) -> np.ndarray:
+    """Which setpoint intervals (ending at sent[1:]) end inside a span or ``after_s`` past it."""
+    ends = sent[1:]
+    hit = np.zeros(ends.size, bool)
+    for start, stop in spans:
+        hit |= (ends >= start) & (ends <= stop + after_s)
+    return hit
 
 
 def _busy_ppo(mission: Mission, obs_dim: int, stop: threading.Event, counts: list[int]) -> None:
@@ -143,7 +189,8 @@ def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[
         )
         server.start()
     policy = _policy(mission)
-    learner = OnboardLearner(policy, mission) if kind == "learn" else None
+    checkpoint = Path(tempfile.mkdtemp(prefix="companion-loop-")) / "learned.safetensors"
+    learner = _TimedLearner(policy, mission, checkpoint=checkpoint) if kind == "learn" else None
     stop, counts = threading.Event(), [0]
     busy = None
     if kind == "ppo-busy":
@@ -172,7 +219,14 @@ def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[
         if proc is not None:
             proc.terminate()
             proc.wait(10)
+        shutil.rmtree(checkpoint.parent, ignore_errors=True)
     gaps = np.diff(sent) * speedup  # vehicle seconds between setpoints
+    period_s = 1.0 / (options.setpoint_rate_hz * speedup)
+    jitter_ms = np.abs(np.diff(sent) - period_s) * 1e3
+    if learner is not None:
+        near = jitter_ms[_during(sent, learner.spans, 2 * period_s)]
+    else:
+        near = jitter_ms if kind == "ppo-busy" else np.zeros(0)
     lat = np.array(agent._decision_lag_ms)
     return {
         "decisions": int(lat.size),
@@ -180,8 +234,16 @@ def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[
         "decision_latency_ms_p99": float(np.percentile(lat, 99)),
         "setpoint_rate_hz": summary["setpoint_rate_hz"],
         "setpoint_jitter_ms_p99": summary["setpoint_jitter_ms_p99"],
+        "setpoint_jitter_ms_max": float(jitter_ms.max()),
+        "setpoint_intervals_over_10ms_off": int((jitter_ms > 10.0).sum()),
         "max_setpoint_gap_vehicle_s": float(gaps.max()),
         "ppo_updates": (learner.updates if learner else 0) + counts[0],
+        "update_ms_p50": float(np.median(learner.update_ms))
+        if learner and learner.updates
+        else None,
+        "intervals_during_updates": int(near.size),
+        "jitter_during_updates_ms_p50": float(np.percentile(near, 50)) if near.size else None,
+        "jitter_during_updates_ms_max": float(near.max()) if near.size else None,
         "end_reason": summary["end_reason"],
     }
 
@@ -196,34 +258,67 @@ def main() -> int:
     p.add_argument(
         "--host-seconds", type=float, default=20.0, help="wall seconds of the bare sleep loop"
     )
+    p.add_argument(
+        "--kinds",
+        default="fly,learn,ppo-busy",
+        help="the flights, in order, of fly, learn, ppo-busy; one named twice flies twice",
+    )
+    p.add_argument(
+        "--load",
+        type=int,
+        default=0,
+        help="busy-looping processes beside every flight and the host loop (other work on "
+        "the companion computer; 0: none)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     sims = args.sim.split(",")
     if not set(sims) <= {"thread", "process"}:
         p.error(f"--sim: expected thread, process or thread,process, got {args.sim}")
+    kinds = args.kinds.split(",")
+    if not set(kinds) <= {"fly", "learn", "ppo-busy"}:
+        p.error(f"--kinds: expected fly, learn or ppo-busy (repeatable), got {args.kinds}")
     torch.set_num_threads(1)
-    runs = [(sim, kind) for sim in sims for kind in ("fly", "learn", "ppo-busy")]
-    report: dict[str, Any] = {
-        f"{kind}" if sims == ["thread"] else f"{kind}@{sim}": fly(
-            kind, args.seconds, args.speedup, sim
-        )
-        for sim, kind in runs
+    runs = []  # (name, sim, kind); a kind named again flies again, as kind#2, ...
+    for sim in sims:
+        for i, kind in enumerate(kinds):
+            n = kinds[: i + 1].count(kind)
+            name = kind if sims == ["thread"] else f"{kind}@{sim}"
+            runs.append((name if n == 1 else f"{name}#{n}", sim, kind))
+    burners = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)
+    ]
+    try:
+        report: dict[str, Any] = {
+            name: fly(kind, args.seconds, args.speedup, sim) for name, sim, kind in runs
+        }
+        report["host"] = host_jitter(args.host_seconds)
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+    report["settings"] = {
+        "seconds": args.seconds,
+        "speedup": args.speedup,
+        "sim": sims,
+        "load": args.load,
     }
-    report["settings"] = {"seconds": args.seconds, "speedup": args.speedup, "sim": sims}
-    report["host"] = host_jitter(args.host_seconds)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
     print(f"{'run':<16} {'decisions':>9} {'lat p50 ms':>10} {'lat p99 ms':>10} {'rate Hz':>8} "
-          f"{'jitter p99 ms':>13} {'max gap s':>9} {'PPO updates':>11}")  # fmt: skip
+          f"{'jitter p99 ms':>13} {'jitter max ms':>13} {'>10 ms':>6} {'max gap s':>9} "
+          f"{'PPO updates':>11} {'during upd: n':>13} {'max ms':>7}")  # fmt: skip
     for name, r in report.items():
         if name in ("settings", "host"):
             continue
         print(
             f"{name:<16} {r['decisions']:>9} {r['decision_latency_ms_p50']:>10.2f} "
             f"{r['decision_latency_ms_p99']:>10.2f} {r['setpoint_rate_hz']:>8.2f} "
-            f"{r['setpoint_jitter_ms_p99']:>13.2f} {r['max_setpoint_gap_vehicle_s']:>9.3f} "
-            f"{r['ppo_updates']:>11}"
+            f"{r['setpoint_jitter_ms_p99']:>13.2f} {r['setpoint_jitter_ms_max']:>13.2f} "
+            f"{r['setpoint_intervals_over_10ms_off']:>6} {r['max_setpoint_gap_vehicle_s']:>9.3f} "
+            f"{r['ppo_updates']:>11} {r['intervals_during_updates']:>13} "
+            f"{r['jitter_during_updates_ms_max'] or 0.0:>7.2f}"
         )
     h = report["host"]
     print(

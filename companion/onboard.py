@@ -1,29 +1,32 @@
 """Learning on board: PPO from the flight's own experience, beside the control loop.
 
 The control loop acts with ``policy`` (sampled actions, as in training) and hands every
-decision to ``record``; every ``learning.horizon`` decisions the batch goes to a worker
-thread, which runs the same ``PPO.update`` as offline training on a second copy of the
-networks, so a setpoint never waits for a gradient step. ``poll`` (called by the control
-loop between decisions) adopts the updated weights when the worker is done, hands them to
-the federation client (in the background; never blocking), adopts a newer global model
-when one has come down, and keeps a local checkpoint so that a restart resumes.
+decision to ``record``; every ``learning.horizon`` decisions the batch goes to a learner
+process (:mod:`companion.learner_process`), which runs the same ``PPO.update`` as offline
+training on its own copy of the networks and optimiser, and writes the checkpoint. The
+update used to run on a thread of this interpreter and stalled the setpoint stream for up
+to 0.22 s through the GIL (issue 11 item 6); in another process no setpoint waits for it.
+
+``poll`` (called by the control loop between decisions) copies the updated weights in
+from shared memory when the learner has answered, hands them to the federation client (in
+the background; never blocking), and adopts a newer global model when one has come down.
+A learner process that raises or dies is logged and restarted from the flying weights (its
+optimiser state is lost), ``max_restarts`` times; after that the flight goes on without
+learning. Nothing here raises into the control loop.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from companion.actions import N_ACTIONS
+from companion.learner_process import LearnerFailed, LearnerProcess
 from companion.policy import ActorCritic
-from companion.ppo import PPO, Batch, PPOConfig, RolloutBuffer
-from companion.weights import save_checkpoint
+from companion.ppo import PPOConfig, RolloutBuffer
 from fedserver.client import BackgroundClient
 from fedserver.weights import NamedArrays
 from missions import Mission
@@ -31,6 +34,9 @@ from missions import Mission
 __all__ = ["OnboardLearner"]
 
 log = logging.getLogger("companion.onboard")
+
+CLOSE_TIMEOUT_S = 120.0
+"""How long ``close`` waits for a running update (s); one takes well under a second."""
 
 
 class OnboardLearner:
@@ -44,6 +50,7 @@ class OnboardLearner:
         federation: BackgroundClient | None = None,
         checkpoint: Path | None = None,
         seed: int = 0,
+        max_restarts: int = 3,
     ) -> None:
         if policy.n_agents != 1:
             raise ValueError("the on-board learner flies one model")
@@ -51,27 +58,40 @@ class OnboardLearner:
         self.policy = policy
         """The acting model (the control loop's)."""
         lc = mission.learning
-        self._learn = ActorCritic(
-            1, policy.obs_dim, N_ACTIONS, lc.actor_hidden, lc.critic_hidden, seed
-        )
-        self._learn.set_weights(0, policy.get_weights(0))
         self.cfg = PPOConfig.from_learning(lc)
-        self._ppo = PPO(self._learn, self.cfg, seed=seed)
         self._buffer = RolloutBuffer(lc.horizon, 1, policy.obs_dim)
         self._arrival_value = self.cfg.gamma * lc.arrival_reward / (1.0 - self.cfg.gamma)
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ppo")
-        self._future: Future[float] | None = None
         self._lock = threading.Lock()
+        self._seed = seed
         self.federation = federation
         self.checkpoint = checkpoint
+        self.max_restarts = max_restarts
         self.global_version = 0
         self.updates = 0
         self.update_ms: list[float] = []
         self.uploads = 0
         self.globals_adopted = 0
+        self.failures = 0
+        """Learner processes that raised or died."""
+        self.error: str | None = None
+        """What the last failure was, for the flight's operator."""
         self._experience = 0
         self._gen = torch.Generator().manual_seed(seed)
         self._last: tuple[np.ndarray, int, float, float, float, bool] | None = None
+        self._out = False  # an update is with the learner process
+        self._global_while_out = False  # a global model came while it was
+        self._proc: LearnerProcess | None = self._start()
+
+    def _start(self) -> LearnerProcess:
+        with self._lock:
+            return LearnerProcess(
+                self.policy, self.mission, checkpoint=self.checkpoint, seed=self._seed
+            )
+
+    @property
+    def pid(self) -> int | None:
+        """The learner process's pid (None once learning has stopped)."""
+        return None if self._proc is None else self._proc.pid
 
     def act(self, state: np.ndarray) -> tuple[int, float, float]:
         """A sampled action for state (1, d): (action, log-prob, value)."""
@@ -120,63 +140,125 @@ class OnboardLearner:
             np.array([learnable]),
         )
         self._experience += int(learnable)
-        if self._buffer.full and self._future is None:
-            last = np.array([0.0 if done else self.value(state)])
-            batch = self._buffer.batch(last, self.cfg)
-            self._buffer.reset()
-            self._future = self._pool.submit(self._update, batch)
-        elif self._buffer.full:
-            self._buffer.reset()  # the worker is still busy: drop this batch, fly on
-
-    def _update(self, batch: Batch) -> float:
-        t0 = time.perf_counter()
-        self._ppo.update(batch)
-        return 1e3 * (time.perf_counter() - t0)
+        if not self._buffer.full:
+            return
+        if self._proc is not None and not self._out:
+            last = 0.0 if done else self.value(state)
+            try:
+                self._proc.send_update(self._buffer, last)
+                self._out = True
+            except LearnerFailed as err:
+                self._failed(err)
+        # Sent, or dropped: the learner is still busy (or gone), so fly on.
+        self._buffer.reset()
 
     @property
     def updating(self) -> bool:
-        return self._future is not None and not self._future.done()
+        """An update is with the learner process, its result not yet taken in by ``poll``."""
+        return self._out
 
     def poll(self) -> None:
         """Between decisions: adopt a finished update, upload it, adopt a newer global."""
-        if self._future is not None and self._future.done():
-            self.update_ms.append(self._future.result())
-            self._future = None
-            self.updates += 1
-            weights = self._learn.get_weights(0)
-            with self._lock:
-                self.policy.set_weights(0, weights)
-            if self.federation is not None:
-                self.federation.submit(
-                    weights,
-                    base_version=self.global_version,
-                    experience=float(max(1, self._experience)),
-                )
-                self._experience = 0
-                self.uploads += 1
-            self._save(weights)
-        if self.federation is not None and self._future is None:
+        if self._proc is not None:
+            try:
+                answer = self._proc.reply()
+                if answer is not None:
+                    self._adopt_update(*answer)
+            except LearnerFailed as err:
+                self._failed(err)
+        if self.federation is not None and not self._out:
             model = self.federation.latest()
             if model is not None and model.version > self.global_version:
                 self.adopt_global(model.arrays, model.version)
+
+    def _adopt_update(self, ms: float, stats: dict[str, float]) -> None:
+        assert self._proc is not None  # only called with an answer from it
+        self._out = False
+        self.update_ms.append(ms)
+        self.updates += 1
+        log.debug("update %d: %.0f ms, %s", self.updates, ms, stats)
+        if self._global_while_out:
+            # The update started from the weights a global model has since replaced: its
+            # result is dropped and the learner starts over from the global model.
+            self._global_while_out = False
+            with self._lock:
+                self._proc.send_weights()
+            return
+        with self._lock:
+            self._proc.take_weights()
+        if self.federation is not None:
+            self.federation.submit(
+                self.policy.get_weights(0),
+                base_version=self.global_version,
+                experience=float(max(1, self._experience)),
+            )
+            self._experience = 0
+            self.uploads += 1
 
     def adopt_global(self, weights: NamedArrays, version: int) -> None:
         """Fly and learn from a global model from now on."""
         with self._lock:
             self.policy.set_weights(0, weights)
-        self._learn.set_weights(0, weights)
+        if self._out:
+            self._global_while_out = True  # handed over when the update comes back
+        elif self._proc is not None:
+            try:
+                with self._lock:
+                    self._proc.send_weights()
+            except LearnerFailed as err:
+                self._failed(err)
         self.global_version = version
         self.globals_adopted += 1
         log.info("adopted global model version %d", version)
 
     def close(self) -> None:
-        """Wait for a running update and keep the final weights."""
-        if self._future is not None:
-            self._future.result()
-            self.poll()
-        self._pool.shutdown(wait=True)
+        """Wait for a running update and keep the final weights; end the learner process."""
+        proc = self._proc
+        if proc is None:
+            return
+        try:
+            if self._out:
+                answer = proc.reply(CLOSE_TIMEOUT_S)
+                if answer is None:
+                    raise LearnerFailed(
+                        f"the learner process (pid {proc.pid}) did not answer in "
+                        f"{CLOSE_TIMEOUT_S:.0f} s; its last update is lost"
+                    )
+                self._adopt_update(*answer)
+        except LearnerFailed as err:
+            self.failures += 1
+            self.error = str(err)
+            log.error("on-board learning: %s", err)
+        self._proc = None
+        self._out = False
+        proc.stop()  # after any checkpoint write and load it was sent
 
-    def _save(self, weights: NamedArrays) -> None:
-        if self.checkpoint is not None:
-            self.checkpoint.parent.mkdir(parents=True, exist_ok=True)
-            save_checkpoint(self.checkpoint, weights, self.mission, self.policy.obs_dim)
+    def _failed(self, err: LearnerFailed) -> None:
+        """Log a failed learner process; start a fresh one or stop learning."""
+        self.failures += 1
+        self.error = str(err)
+        self._out = self._global_while_out = False
+        if self._proc is not None:
+            self._proc.kill()
+        if self.failures > self.max_restarts:
+            self._proc = None
+            log.error(
+                "on-board learning stopped after %d failure%s; the flight goes on with the "
+                "current policy. %s",
+                self.failures,
+                "" if self.failures == 1 else "s",
+                err,
+            )
+            return
+        log.error(
+            "on-board learning failed; restarting it from the flying weights, without its "
+            "optimiser state (restart %d of %d). %s",
+            self.failures,
+            self.max_restarts,
+            err,
+        )
+        try:
+            self._proc = self._start()
+        except Exception as exc:  # a learner that cannot start must not end the flight
+            self._proc = None
+            log.error("on-board learning stopped: the learner process did not start: %s", exc)
