@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from companion.actions import N_ACTIONS, STAY, best_direction, velocity_setpoints
+from companion.autopilot_fence import install_autopilot_fence
 from companion.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
 from companion.onboard import OnboardLearner
 from companion.perception import (
@@ -115,6 +116,10 @@ class FlyOptions:
     and MAVProxy pace theirs); a telemetry radio has no room for a flood."""
     arm_retry_period_s: float = 1.0
     """Vehicle seconds between retries of a command refused as "not now"."""
+    autopilot_fence: bool = True
+    """Before arming, write the area and altitude band into the autopilot's own geofence
+    with a breach action, and read it back (companion.autopilot_fence): it holds even if
+    the companion dies."""
 
 
 @dataclass(frozen=True)
@@ -338,6 +343,8 @@ class Agent:
     def _take_control(self) -> None:
         link, opt = self.link, self.opt
         tel = link.telemetry()
+        if opt.autopilot_fence:  # before arming; a fence that differs raises LinkError
+            self._event("autopilot_fence", **install_autopilot_fence(link, self.mission).summary())
         if link.flavour == "ardupilot":
             # GUIDED needs a position estimate too: refused as FAILED until the EKF has one.
             self._until_accepted("GUIDED", lambda: link.set_mode("GUIDED"))
@@ -632,6 +639,7 @@ class Agent:
                 # loss after a setpoint gap), as its STATUSTEXT says.
                 texts = " ".join(tel.statustext[-5:]).lower()
                 failsafe = "failsafe" in texts or ("offboard" in texts and "lost" in texts)
+                failsafe = failsafe or "fence breached" in texts  # the autopilot's fence
                 reason = "autopilot_failsafe" if failsafe else "operator_override"
                 self._intervene(reason, f"mode changed to {tel.mode}")
                 self._stop_commanding(reason)

@@ -148,6 +148,13 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--time-limit", type=float, default=None, help="vehicle s of search")
     f.add_argument("--no-arm", action="store_true", help="wait for the pilot to arm")
     f.add_argument(
+        "--autopilot-fence",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write the area and altitude band into the autopilot's own geofence, verified,"
+        " before arming (default on)",
+    )
+    f.add_argument(
         "--ready-timeout",
         type=float,
         default=120.0,
@@ -414,6 +421,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         end=args.end,
         arm=not args.no_arm,
         ready_timeout_s=args.ready_timeout,
+        autopilot_fence=args.autopilot_fence,
     )
     link: VehicleLink
     _check_url(args.link, args.connect)

@@ -18,19 +18,25 @@ What it does, as a companion computer on a real vehicle should (../shared/MAVLIN
   pacing are judged on the vehicle's time;
 - sends commands (COMMAND_LONG) and waits for the COMMAND_ACK from the commanded system and
   component, with retries; sends velocity setpoints in LOCAL_NED with a velocity-only
-  type_mask (0x0DC7).
+  type_mask (0x0DC7);
+- sets parameters in their own type (PX4 integers bytewise), confirmed by the PARAM_VALUE
+  that answers, and uploads and reads back the fence with the mission protocol
+  (MAV_MISSION_TYPE_FENCE), for ``companion.autopilot_fence``.
 
 Optional MAVLink 2 signing with a 32-byte key from a file.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
+import queue
+import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -79,6 +85,26 @@ ARDUPILOT_DATA_STREAMS = (
 SYS_STATUS, GLOBAL_POSITION_INT and LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE.
 ArduPilot applies them to the port (channel) the request came in on."""
 
+MISSION_REPLIES = frozenset(
+    {"MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK", "MISSION_COUNT"}
+    | {"MISSION_ITEM_INT", "MISSION_ITEM"}
+)
+"""What the autopilot answers in the mission protocol (fence upload and download)."""
+_TYPE_NAME = {
+    MAV.MAV_MISSION_TYPE_MISSION: "mission",
+    MAV.MAV_MISSION_TYPE_FENCE: "fence",
+    MAV.MAV_MISSION_TYPE_RALLY: "rally",
+}
+_INT_PARAM_FORMATS = {
+    MAV.MAV_PARAM_TYPE_INT8: "i",
+    MAV.MAV_PARAM_TYPE_INT16: "i",
+    MAV.MAV_PARAM_TYPE_INT32: "i",
+    MAV.MAV_PARAM_TYPE_UINT8: "I",
+    MAV.MAV_PARAM_TYPE_UINT16: "I",
+    MAV.MAV_PARAM_TYPE_UINT32: "I",
+}
+"""struct formats of PX4's bytewise integer parameters (the int in the float's 4 bytes)."""
+
 log = logging.getLogger("companion.link")
 
 PREARM_CHECK = 0x10000000
@@ -95,6 +121,7 @@ __all__ = [
     "Flavour",
     "LinkError",
     "MavlinkLink",
+    "MissionItem",
     "Telemetry",
     "VehicleLink",
     "clock_rate",
@@ -182,6 +209,25 @@ class Telemetry:
     does not report them (no SYS_STATUS yet, or the bit not present)."""
 
 
+@dataclass(frozen=True)
+class MissionItem:
+    """One item of a mission, fence or rally list as MISSION_ITEM_INT carries it (no seq)."""
+
+    command: int
+    """MAV_CMD (5001: an inclusion polygon's vertex)."""
+    frame: int
+    """MAV_FRAME (0: MAV_FRAME_GLOBAL)."""
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+    x: int = 0
+    """Latitude * 1e7 for a global frame."""
+    y: int = 0
+    """Longitude * 1e7."""
+    z: float = 0.0
+
+
 def clock_rate(points: list[tuple[float, int]]) -> float:
     """Vehicle seconds per wall second from (time.monotonic(), time_boot_ms) samples, 1.0
     until they span 0.2 s; clamped to [0.01, 1000]."""
@@ -234,6 +280,10 @@ class VehicleLink(Protocol):
     def return_to_launch(self) -> None: ...
     def in_control_mode(self, tel: Telemetry) -> bool: ...
     def send_velocity_enu(self, vel_enu: np.ndarray) -> None: ...
+    def read_param(self, name: str) -> float: ...
+    def set_param(self, name: str, value: float) -> float: ...
+    def upload_fence(self, items: Sequence[MissionItem]) -> None: ...
+    def download_fence(self) -> list[MissionItem]: ...
     def close(self) -> None: ...
 
 
@@ -366,6 +416,9 @@ class MavlinkLink(LinkState):
         self._send_lock = threading.Lock()
         LinkState.__init__(self)
         self._acks: dict[int, tuple[threading.Event, list[int]]] = {}
+        self._param_waits: dict[str, tuple[threading.Event, list[tuple[float, int]]]] = {}
+        self._mission_inbox: queue.Queue[Any] | None = None
+        """MISSION_* replies addressed to the companion, while a transfer runs."""
         self._stop = threading.Event()
         self.target_system = target_system
         self.flavour: Flavour | None = None
@@ -516,6 +569,222 @@ class MavlinkLink(LinkState):
             0,
         )
 
+    # -- parameters and the fence (companion.autopilot_fence) ---------------------------
+
+    def read_param(self, name: str, timeout: float = 1.0, retries: int = 3) -> float:
+        """PARAM_REQUEST_READ, waiting for its PARAM_VALUE; the value (``LinkError`` if the
+        autopilot has no such parameter or does not answer)."""
+        value, _ = self._param_exchange(
+            name,
+            lambda: self._send("param_request_read_send", self._sys(), 1, name.encode(), -1),
+            None,
+            timeout,
+            retries,
+        )
+        return value
+
+    def set_param(self, name: str, value: float, timeout: float = 1.0, retries: int = 3) -> float:
+        """PARAM_SET in the parameter's own type (read first), confirmed by the PARAM_VALUE
+        the autopilot sends back; returns the value it confirmed."""
+        _, kind = self._param_exchange(
+            name,
+            lambda: self._send("param_request_read_send", self._sys(), 1, name.encode(), -1),
+            None,
+            timeout,
+            retries,
+        )
+        wire = self._encode_param(float(value), kind)
+        confirmed, _ = self._param_exchange(
+            name,
+            lambda: self._send("param_set_send", self._sys(), 1, name.encode(), wire, kind),
+            float(value),
+            timeout,
+            retries,
+        )
+        return confirmed
+
+    def _param_exchange(
+        self,
+        name: str,
+        send: Callable[[], object],
+        want: float | None,
+        timeout: float,
+        retries: int,
+    ) -> tuple[float, int]:
+        """Send, and wait for PARAM_VALUE of ``name`` (with ``want``: one that says it);
+        (value, MAV_PARAM_TYPE). Without the wanted value, the last one heard is returned."""
+        event = threading.Event()
+        box: list[tuple[float, int]] = []
+        with self._state_lock:
+            self._param_waits[name] = (event, box)
+        try:
+            for _ in range(retries + 1):
+                send()
+                end = time.monotonic() + timeout
+                while event.wait(max(0.0, end - time.monotonic())):
+                    with self._state_lock:
+                        got = box[-1]
+                        event.clear()
+                    if want is None or _same_param(got[0], want):
+                        return got
+            if box:
+                return box[-1]
+            raise LinkError(f"parameter {name}: no PARAM_VALUE from the autopilot (no such name?)")
+        finally:
+            with self._state_lock:
+                self._param_waits.pop(name, None)
+
+    def _encode_param(self, value: float, kind: int) -> float:
+        """The PARAM_SET float field: PX4 puts integers in it bytewise, ArduPilot casts."""
+        if self.flavour == "px4" and kind in _INT_PARAM_FORMATS:
+            fmt = _INT_PARAM_FORMATS[kind]
+            return float(struct.unpack("<f", struct.pack(f"<{fmt}", round(value)))[0])
+        return value
+
+    def _decode_param(self, wire: float, kind: int) -> float:
+        if self.flavour == "px4" and kind in _INT_PARAM_FORMATS:
+            return float(struct.unpack(f"<{_INT_PARAM_FORMATS[kind]}", struct.pack("<f", wire))[0])
+        return float(wire)
+
+    def upload_fence(self, items: Sequence[MissionItem], timeout: float = 1.0) -> None:
+        """The fence (MAV_MISSION_TYPE_FENCE) with the mission protocol: MISSION_COUNT, a
+        MISSION_ITEM_INT for each MISSION_REQUEST(_INT), until the MISSION_ACK; a refusal
+        is a ``LinkError`` naming the autopilot's MAV_MISSION_RESULT."""
+        self._upload_items(MAV.MAV_MISSION_TYPE_FENCE, list(items), timeout)
+
+    def download_fence(self, timeout: float = 1.0) -> list[MissionItem]:
+        """The fence the autopilot holds: MISSION_REQUEST_LIST, MISSION_COUNT, one
+        MISSION_REQUEST_INT per item, MISSION_ACK."""
+        return self._download_items(MAV.MAV_MISSION_TYPE_FENCE, timeout)
+
+    def _upload_items(
+        self, mission_type: int, items: list[MissionItem], timeout: float, retries: int = 5
+    ) -> None:
+        sys = self._sys()
+        inbox = self._open_mission_inbox()
+
+        def send_count() -> None:
+            self._send("mission_count_send", sys, 1, len(items), mission_type)
+
+        def send_item(seq: int) -> None:
+            it = items[seq]
+            self._send(
+                "mission_item_int_send", sys, 1, seq, it.frame, it.command, 0, 0,
+                it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, mission_type,
+            )  # fmt: skip
+
+        try:
+            resend: Callable[[], object] = send_count
+            resend()
+            silent = 0
+            while True:
+                try:
+                    msg = inbox.get(timeout=timeout)
+                except queue.Empty:
+                    silent += 1
+                    if silent > retries:
+                        raise LinkError(f"{_TYPE_NAME[mission_type]} upload: no answer") from None
+                    resend()  # the vehicle asks again for what it lacks
+                    continue
+                if int(getattr(msg, "mission_type", 0)) != mission_type:
+                    continue
+                kind = msg.get_type()
+                if kind in ("MISSION_REQUEST", "MISSION_REQUEST_INT"):
+                    seq = int(msg.seq)
+                    if not 0 <= seq < len(items):
+                        raise LinkError(f"{_TYPE_NAME[mission_type]} upload: asked for item {seq}")
+                    silent = 0
+                    resend = functools.partial(send_item, seq)
+                    resend()
+                elif kind == "MISSION_ACK":
+                    if int(msg.type) != MAV.MAV_MISSION_ACCEPTED:
+                        raise LinkError(
+                            f"{_TYPE_NAME[mission_type]} upload refused: "
+                            f"{_mission_result(int(msg.type))}"
+                        )
+                    return
+        finally:
+            self._close_mission_inbox()
+
+    def _download_items(
+        self, mission_type: int, timeout: float, retries: int = 5
+    ) -> list[MissionItem]:
+        sys = self._sys()
+        what = _TYPE_NAME[mission_type]
+        inbox = self._open_mission_inbox()
+
+        def wait_for(want: str, seq: int | None, send: Callable[[], object]) -> Any:
+            for _ in range(retries + 1):
+                send()
+                end = time.monotonic() + timeout
+                while (left := end - time.monotonic()) > 0:
+                    try:
+                        msg = inbox.get(timeout=left)
+                    except queue.Empty:
+                        break
+                    if int(getattr(msg, "mission_type", 0)) != mission_type:
+                        continue
+                    kind = msg.get_type()
+                    if kind == "MISSION_ACK":
+                        raise LinkError(
+                            f"{what} download refused: {_mission_result(int(msg.type))}"
+                        )
+                    if kind.startswith(want) and (seq is None or int(msg.seq) == seq):
+                        return msg
+            raise LinkError(f"{what} download: no {want} from the autopilot")
+
+        try:
+            count = wait_for(
+                "MISSION_COUNT",
+                None,
+                lambda: self._send("mission_request_list_send", sys, 1, mission_type),
+            )
+            items = []
+            for seq in range(int(count.count)):
+                msg = wait_for(
+                    "MISSION_ITEM",
+                    seq,
+                    functools.partial(
+                        self._send, "mission_request_int_send", sys, 1, seq, mission_type
+                    ),
+                )
+                items.append(_mission_item(msg))
+            self._send("mission_ack_send", sys, 1, MAV.MAV_MISSION_ACCEPTED, mission_type)
+            return items
+        finally:
+            self._close_mission_inbox()
+
+    def _open_mission_inbox(self) -> queue.Queue[Any]:
+        inbox: queue.Queue[Any] = queue.Queue()
+        with self._state_lock:
+            if self._mission_inbox is not None:
+                raise LinkError("a mission transfer is already running on this link")
+            self._mission_inbox = inbox
+        return inbox
+
+    def _close_mission_inbox(self) -> None:
+        with self._state_lock:
+            self._mission_inbox = None
+
+    def _on_param_value(self, msg: Any) -> None:
+        """PARAM_VALUE (under the state lock): to whoever waits for that name."""
+        waiting = self._param_waits.get(str(msg.param_id))
+        if waiting is not None:
+            kind = int(msg.param_type)
+            waiting[1].append((self._decode_param(float(msg.param_value), kind), kind))
+            waiting[0].set()
+
+    def _on_mission_reply(self, msg: Any) -> None:
+        """A MISSION_* message (under the state lock): to the running transfer, if it is
+        addressed to the companion (not to a ground station's transfer beside it)."""
+        inbox = self._mission_inbox
+        to_us = msg.target_system in (0, self._conn.mav.srcSystem) and msg.target_component in (
+            0,
+            COMPANION_COMPONENT,
+        )
+        if inbox is not None and to_us:
+            inbox.put(msg)
+
     # -- threads ----------------------------------------------------------------------
 
     def _send(self, method: str, *args: Any) -> bool:
@@ -619,8 +888,42 @@ class MavlinkLink(LinkState):
                 )
             elif kind == "STATUSTEXT":
                 self._texts.append(str(msg.text))
+            elif kind == "PARAM_VALUE":
+                self._on_param_value(msg)
+            elif kind in MISSION_REPLIES:
+                self._on_mission_reply(msg)
             elif kind == "COMMAND_ACK":
                 waiting = self._acks.get(int(msg.command))
                 if waiting is not None and msg.result != MAV.MAV_RESULT_IN_PROGRESS:
                     waiting[1].append(int(msg.result))
                     waiting[0].set()
+
+
+def _same_param(got: float, want: float) -> bool:
+    """A PARAM_VALUE says ``want`` (float32 on the wire)."""
+    return abs(got - want) <= 1e-6 * max(1.0, abs(want))
+
+
+def _mission_result(result: int) -> str:
+    """MAV_MISSION_RESULT's name (``MAV_MISSION_INVALID_PARAM1``) or its number."""
+    entry = MAV.enums["MAV_MISSION_RESULT"].get(result)
+    return f"{entry.name} ({result})" if entry is not None else f"MAV_MISSION_RESULT {result}"
+
+
+def _mission_item(msg: Any) -> MissionItem:
+    """A received MISSION_ITEM_INT (or float MISSION_ITEM) as a ``MissionItem``."""
+    if msg.get_type() == "MISSION_ITEM":
+        x, y = round(msg.x * 1e7), round(msg.y * 1e7)
+    else:
+        x, y = int(msg.x), int(msg.y)
+    return MissionItem(
+        command=int(msg.command),
+        frame=int(msg.frame),
+        param1=float(msg.param1),
+        param2=float(msg.param2),
+        param3=float(msg.param3),
+        param4=float(msg.param4),
+        x=x,
+        y=y,
+        z=float(msg.z),
+    )

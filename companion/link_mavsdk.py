@@ -75,7 +75,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Mapping
+from collections.abc import AsyncIterator, Callable, Coroutine, Mapping, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
@@ -89,6 +89,7 @@ from companion.link import (
     Flavour,
     LinkError,
     LinkState,
+    MissionItem,
     clock_rate,
     valid_fix,
 )
@@ -330,6 +331,7 @@ class MavsdkLink(LinkState):
         self._offboard: Any = None
         self._param: Any = None
         self._direct: Any = None
+        self._mission_raw: Any = None
 
     # -- the private loop -------------------------------------------------------------
 
@@ -370,7 +372,7 @@ class MavsdkLink(LinkState):
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
             plugins = (self._direct, self._offboard, self._action, self._param, self._telemetry)
-            for plugin in plugins:
+            for plugin in (*plugins, self._mission_raw):
                 if plugin is not None:
                     plugin.destroy()
             self._mavsdk.destroy()
@@ -777,6 +779,99 @@ class MavsdkLink(LinkState):
 
     def return_to_launch(self) -> None:
         self.set_mode("RTL")
+
+    # -- parameters and the fence (companion.autopilot_fence) ---------------------------
+
+    def read_param(self, name: str) -> float:
+        """A parameter's value through the param plugin (float, else int)."""
+        self._require()
+        return self._call(f"get {name}", self._get_param(name))[0]
+
+    def set_param(self, name: str, value: float) -> float:
+        """Set a parameter in its own type (the param plugin waits for the autopilot's
+        PARAM_VALUE), then read it back; returns the value the autopilot holds."""
+        self._require()
+
+        async def set_and_read() -> float:
+            from mavsdk.plugins.param import ParamError, ParamResult
+
+            _, is_int = await self._get_param(name)
+            try:
+                if is_int:
+                    await self._param.set_param_int(name, round(value))
+                else:
+                    await self._param.set_param_float(name, float(value))
+            except ParamError as err:
+                # ArduCopter 4.7 confirms a PARAM_SET of FENCE_ACTION (INT8) with a REAL32
+                # PARAM_VALUE, which MAVSDK calls WRONG_TYPE: the value read back judges.
+                if err.result not in (ParamResult.WRONG_TYPE, ParamResult.TYPE_MISMATCH):
+                    raise
+            return (await self._get_param(name))[0]
+
+        return self._call(f"set {name}", set_and_read())
+
+    async def _get_param(self, name: str) -> tuple[float, bool]:
+        """(value, is an integer parameter): MAVSDK's typed getters, float first."""
+        from mavsdk.plugins.param import ParamError, ParamResult
+
+        try:
+            return float(await self._param.get_param_float(name)), False
+        except ParamError as err:
+            if err.result not in (ParamResult.WRONG_TYPE, ParamResult.TYPE_MISMATCH):
+                raise
+        return float(await self._param.get_param_int(name)), True
+
+    def upload_fence(self, items: Sequence[MissionItem]) -> None:
+        """The fence items through MAVSDK's mission_raw plugin (``upload_geofence``: the
+        mission protocol with MAV_MISSION_TYPE_FENCE)."""
+        from mavsdk.plugins.mission_raw import MissionItem as RawItem
+
+        raw = [
+            RawItem(
+                seq=i,
+                frame=it.frame,
+                command=it.command,
+                current=0,
+                autocontinue=0,
+                param1=it.param1,
+                param2=it.param2,
+                param3=it.param3,
+                param4=it.param4,
+                x=it.x,
+                y=it.y,
+                z=it.z,
+                mission_type=MAV.MAV_MISSION_TYPE_FENCE,
+            )
+            for i, it in enumerate(items)
+        ]
+        self._call("upload_geofence", self._mission().upload_geofence(raw))
+
+    def download_fence(self) -> list[MissionItem]:
+        """The fence the autopilot holds (mission_raw ``download_geofence``)."""
+        raw = self._call("download_geofence", self._mission().download_geofence())
+        return [
+            MissionItem(
+                command=int(r.command),
+                frame=int(r.frame),
+                param1=float(r.param1),
+                param2=float(r.param2),
+                param3=float(r.param3),
+                param4=float(r.param4),
+                x=int(r.x),
+                y=int(r.y),
+                z=float(r.z),
+            )
+            for r in raw
+        ]
+
+    def _mission(self) -> Any:
+        """The mission_raw plugin, made on first use."""
+        self._require()
+        if self._mission_raw is None:
+            from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+
+            self._mission_raw = MissionRawAsync(self._system)
+        return self._mission_raw
 
     def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
         """The newest velocity setpoint (ENU m/s), for the sender task; never blocks or
