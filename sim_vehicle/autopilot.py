@@ -14,6 +14,7 @@ geodetic origin. Geodetic positions come from ``pymap3d``.
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 import struct
@@ -335,9 +336,14 @@ the SITL: lift-off 4.1 s after arming when the takeoff comes at once)..."""
 TAKEOFF_RAMP_S = 1.2
 """... and seconds of throttle ramp on the ground before the climb (SITL: 0.2 m up 1.8 s
 after a late takeoff command, of which ~0.6 s are the first climb)."""
-BRAKE_TAU = 1.6
+RESPONSE_LAG_S = 0.05
+"""ArduCopter: seconds from a setpoint to the start of the motion it asks for (the SITL's
+attitude and estimator lag: at 0.5 s into a 2 m/s step it flew 0.55 m/s, a jerk-limited
+path from the setpoint's arrival 0.7)."""
+BRAKE_TAU = 1.5
 """ArduCopter BRAKE's time constant, s: from 2 m/s the SITL was at 1.55, 1.05 and 0.51 m/s
-0.5, 1 and 2 s later and stopped 2.95 m on (a lag of 1.6 s: 1.46, 1.07, 0.57 m/s, 3.2 m)."""
+0.5, 1 and 2 s later and stopped 2.95 m on (a lag of 1.5 s after RESPONSE_LAG_S: 1.48,
+1.06, 0.56 m/s, 3.1 m). Its decay is the shape: no jerk limit on top."""
 BRAKED = 0.02
 """Horizontal m/s of the shaped command under which a brake has ended."""
 PILOT_STOPPED = 0.2
@@ -512,6 +518,7 @@ class Autopilot:
         """ArduCopter entered a hold mode moving: it brakes to a stop, then holds there."""
         self._command_enu: FloatArray = np.zeros(3)
         self._command_acc_enu: FloatArray = np.zeros(3)
+        self._targets: collections.deque[tuple[float, FloatArray]] = collections.deque()
         self._outbox: list[Message] = []
         self._rates: dict[int, dict[int, float]] = {
             channel: dict(DEFAULT_RATES[self.flavour]) for channel in CHANNELS
@@ -589,6 +596,7 @@ class Autopilot:
         self.vel_enu = np.zeros(3)
         self._command_enu = np.zeros(3)
         self._command_acc_enu = np.zeros(3)
+        self._targets.clear()
         self._pos_lla = None
         self.ground_up = float(self.home_enu[2])
         self.armed = False
@@ -1297,7 +1305,10 @@ class Autopilot:
         self._check_timeouts()
         self._auto_disarm()
         self._boot_events()
-        self._command_enu = self._shape(self._velocity_target(), dt)
+        target = self._velocity_target()
+        if not self.armed:
+            self._targets.clear()  # motors off: nothing lags (a crash falls at once)
+        self._command_enu = self._shape(self._lagged(target) if self.armed else target, dt)
         self._check_fence()
 
     def _check_fence(self) -> None:
@@ -1471,6 +1482,14 @@ class Autopilot:
         name = "PILOT_ACCEL_Z" if self.mode.pilot else "WPNAV_ACCEL_Z"
         return min(self.param(name) / 100.0, self.config.max_accel)
 
+    def _lagged(self, target_enu: FloatArray) -> FloatArray:
+        """The target of RESPONSE_LAG_S ago: ArduCopter's setpoint-to-motion latency."""
+        targets = self._targets
+        targets.append((self.now, target_enu))
+        while len(targets) > 1 and targets[1][0] <= self.now - RESPONSE_LAG_S:
+            targets.popleft()
+        return targets[0][1]
+
     def _shape(self, target_enu: FloatArray, dt: float) -> FloatArray:
         """ArduCopter's jerk-limited path from the last command to ``target_enu``: the
         acceleration moves toward the square-root controller's demand at PSC_JERK_*,
@@ -1499,6 +1518,8 @@ class Autopilot:
         demand_z = float(np.clip(wanted_z, -accel_z, accel_z))
         accel[2] += float(np.clip(demand_z - accel[2], -jerk_z * dt, jerk_z * dt))
         velocity += accel * dt
+        if self.mode.name == "BRAKE":
+            velocity[:2], accel[:2] = target_enu[:2], 0.0
         self._command_acc_enu = accel
         return velocity
 

@@ -358,6 +358,9 @@ class _Link:
         self.parser = _new_parser(signing_key)
         self.has_layout = False
         """Whether this link has been sent the payload's sensor layout."""
+        self.heard = False
+        """Whether a good frame came in on this link: ArduPilot sends STATUSTEXT only to a
+        channel that has heard from its client (a silent client gets none)."""
 
     def send_bytes(self, data: bytes) -> None:
         """Queue one frame; it leaves with the next ``flush``."""
@@ -719,6 +722,7 @@ class MavlinkServer:
                 self._log_bad(vehicle, f"MAVLink 1 frame on {link.name}")
                 continue
             counters.frames += 1
+            link.heard = True
             try:
                 replies = autopilot.handle(msg, self.now, link.channel)
             except Exception as exc:  # one bad message must not take the vehicle down
@@ -788,7 +792,7 @@ class MavlinkServer:
             # Like ArduPilot SITL, a vehicle says nothing until someone listens; its events
             # wait (a few) in the autopilot's outbox.
             if vehicle.links:
-                self._broadcast(vehicle, autopilot.events(self.now))
+                self._broadcast_events(vehicle, autopilot.events(self.now))
                 for channel in {link.channel for link in vehicle.links}:
                     due = autopilot.due(self.now, channel)
                     if due:
@@ -863,6 +867,21 @@ class MavlinkServer:
             other.autopilot.episode_report(self.world.episode, self.world.map_number)
         log.info("episode %d on map %d", self.world.episode, self.world.map_number)
         return mavlink.MAV_RESULT_ACCEPTED
+
+    def _broadcast_events(self, vehicle: _Vehicle, messages: list[Message]) -> None:
+        """Events to every link; ArduPilot's STATUSTEXTs only to links that have heard from
+        their client (as the SITL: MAVLINK_NOTES)."""
+        if self.flavour != "ardupilot" or all(link.heard for link in vehicle.links):
+            self._broadcast(vehicle, messages)
+            return
+        texts = [m for m in messages if m.get_type() == "STATUSTEXT"]
+        self._broadcast(vehicle, [m for m in messages if m.get_type() != "STATUSTEXT"])
+        mav = vehicle.autopilot.mav
+        for msg in texts:
+            data = msg.pack(mav)
+            for link in vehicle.links:
+                if link.heard:
+                    link.send_bytes(data)
 
     def _broadcast(
         self, vehicle: _Vehicle, messages: list[Message], channel: int | None = None
