@@ -24,7 +24,9 @@ Exceptions (all in ``fedserver.errors``; every one is a ``ValueError``)::
         ├── IncompatibleUpdate   tensors differ from the model: name, shape, dtype, NaN/inf
         │   └── UpdateOutOfBounds    ||update - base|| beyond the configured bound
         ├── MalformedWeights     bytes that are not a safetensors model of float tensors
-        │   └── ChecksumMismatch     a body whose SHA-256 is not the declared one
+        │   ├── ChecksumMismatch     a body whose SHA-256 is not the declared one
+        │   └── BodyTooLarge         a body (or its inflation) beyond the model's size
+        ├── OutOfRange           a number from a client out of range or not finite
         ├── StaleUpdate          an upload for a round other than the one being collected
         │   └── TooStale             a base version further behind than accepted
         ├── ConflictingUpload    an idempotency key reused by another client
@@ -41,12 +43,14 @@ non-finite weight, a zero total weight (fedavg) or an unknown strategy name.
 from fedserver.channel import RoundResult, SimulatedChannel, participants
 from fedserver.codec import checksum, decode, encode, load_file, save_file
 from fedserver.errors import (
+    BodyTooLarge,
     ChecksumMismatch,
     ConflictingUpload,
     FederationError,
     IncompatibleUpdate,
     MalformedWeights,
     NotSelected,
+    OutOfRange,
     StaleUpdate,
     TooStale,
     UnknownBaseVersion,
@@ -58,6 +62,7 @@ from fedserver.weights import NamedArrays, check_compatible
 
 __all__ = [
     "STRATEGIES",
+    "BodyTooLarge",
     "ChecksumMismatch",
     "ConflictingUpload",
     "FederationError",
@@ -65,6 +70,7 @@ __all__ = [
     "MalformedWeights",
     "NamedArrays",
     "NotSelected",
+    "OutOfRange",
     "RoundResult",
     "SimulatedChannel",
     "StaleUpdate",

@@ -1,7 +1,8 @@
 """The client side of federation, for companions and the offline trainer.
 
 ``FedClient`` makes blocking calls with timeouts and retries (exponential backoff with full
-jitter on connection errors, timeouts, 429 and 5xx; a 4xx answer is final). An upload is
+jitter on connection errors, timeouts, 429 and 5xx, never sooner than a 429's
+``Retry-After``; any other 4xx answer is final). An upload is
 encoded once and sent over every server URL at once (multipath, Section 5.6), each copy
 with the same idempotency key, so the server applies it once however many copies and
 retries arrive, before or after a server restart.
@@ -289,12 +290,14 @@ class FedClient:
         http = self._http[path_index]
         policy = self.retry
         last = "no attempt"
+        asked = 0.0  # the server's Retry-After, capped by max_backoff_s
         for attempt in range(policy.attempts):
             if attempt:
                 cap = min(policy.max_backoff_s, policy.backoff_s * 2 ** (attempt - 1))
                 with self._rng_lock:
                     pause = float(self._rng.uniform(0.0, cap))
-                time.sleep(pause)
+                time.sleep(max(pause, asked))
+                asked = 0.0
             content = kw.get("content")
             try:
                 resp = http.request(method, path, **kw)
@@ -306,6 +309,7 @@ class FedClient:
             self._count(sent=len(content) if content is not None else 0, received=len(resp.content))
             if resp.status_code == 429 or resp.status_code >= 500:
                 last = f"HTTP {resp.status_code}"
+                asked = min(policy.max_backoff_s, _retry_after(resp))
                 continue
             return resp
         raise Unreachable(f"{http.base_url}{path}: {last} after {policy.attempts} attempts")
@@ -314,6 +318,14 @@ class FedClient:
         with self._count_lock:
             self.bytes_sent += sent
             self.bytes_received += received
+
+
+def _retry_after(resp: httpx.Response) -> float:
+    """Seconds the answer's ``Retry-After`` asks to wait (0 when absent or a date)."""
+    try:
+        return max(0.0, float(resp.headers.get("retry-after", "0")))
+    except ValueError:
+        return 0.0
 
 
 def _rejected(resp: httpx.Response) -> Rejected:

@@ -2,8 +2,8 @@
 
 A client may send the same update several times: over several paths at once (Section
 5.6's duplicate sending) or again after a timeout. The inbox keeps the first copy that
-arrives from each client and counts the others. Both the live HTTP server and the
-simulated channel collect uploads through it.
+arrives from each client and counts the others. The simulated channel collects uploads
+through it (the live server keeps its round's uploads in a ``strategy.UpdateStack``).
 """
 
 from __future__ import annotations

@@ -15,10 +15,16 @@ Asynchronous (buffered) mode: any registered UAV uploads whenever it has an upda
 models, each weighted by its experience times ``(1 + s)^-staleness_exponent`` where s is how
 many versions its base lags the model it is applied to, and publishes the next version.
 
-Every upload is checked before it counts (``validate``): tensor names, shapes and dtypes
-as the global model, finite values, a known base version, and
+Every upload is checked before it counts (``validate``): an experience weight that is
+finite, positive and at most ``max_experience``, tensor names, shapes and dtypes as the
+global model, finite values, a known base version, and
 ``||update - base|| <= max_update_ratio * ||base||``. The same update sent twice, or over
 two paths, is applied once: by its idempotency key, and in a sync round by its client.
+
+A sync round's accepted uploads are copied into one ``UpdateStack`` (a row per selected
+client, in registration order) as they arrive, so closing the round is one pass of the
+strategy over one matrix. Counters (accepted, duplicates, refusals by reason) are kept in
+the ledger and survive restarts.
 """
 
 from __future__ import annotations
@@ -40,15 +46,16 @@ from fedserver.codec import checksum, encode
 from fedserver.errors import (
     ConflictingUpload,
     NotSelected,
+    OutOfRange,
     StaleUpdate,
     TooStale,
     UnknownBaseVersion,
     UpdateOutOfBounds,
+    refusal_code,
 )
-from fedserver.inbox import UploadInbox
 from fedserver.store import RoundRecord, Store, UploadRecord
-from fedserver.strategy import Update, aggregate
-from fedserver.weights import NamedArrays, check_compatible
+from fedserver.strategy import Update, UpdateStack, aggregate
+from fedserver.weights import Layout, NamedArrays, check_compatible
 from missions.schema import Federation
 
 __all__ = ["Coordinator", "Decision", "Upload", "select_clients"]
@@ -66,7 +73,8 @@ class Upload:
     arrays: NamedArrays
     base_version: int
     experience: float
-    """Experience weight (environment steps trained on since the base), > 0 finite."""
+    """Experience weight (environment steps trained on since the base), finite, > 0 and at
+    most ``max_experience``."""
     key: str
     """Idempotency key: the same for every copy and retry of this update."""
     checksum: str
@@ -99,6 +107,15 @@ def _l2(arrays: NamedArrays) -> float:
     return math.sqrt(sum(float(np.square(a, dtype=np.float64).sum()) for a in arrays.values()))
 
 
+def _l2_distance(a: NamedArrays, b: NamedArrays) -> float:
+    """||a - b|| over all tensors, one tensor's float64 difference in memory at a time."""
+    total = 0.0
+    for name, ref in b.items():
+        diff = a[name].astype(np.float64) - ref
+        total += float(np.square(diff, dtype=np.float64).sum())
+    return math.sqrt(total)
+
+
 class Coordinator:
     """Rounds, uploads and models of one federation, backed by a ``Store``. Thread-safe."""
 
@@ -123,9 +140,8 @@ class Coordinator:
         self.store = store
         self._lock = threading.RLock()
         self._cache: OrderedDict[int, NamedArrays] = OrderedDict()
-        self.accepted = 0
-        self.duplicates = 0
-        self.rejected = 0
+        self._norms: dict[int, float] = {}
+        self._counts = store.counters()
         models = store.models()
         if not models:
             if initial_model is None:
@@ -146,9 +162,11 @@ class Coordinator:
             m.version: m.checksum for m in models if self.store.model_path(m.version).exists()
         }
         self.global_model = self.model(self.version)
+        self.layout = Layout.of(self.global_model)
+        """Names, shapes and dtypes every upload must have (every version has the same)."""
         self._keys: dict[str, UploadRecord] = {u.idem_key: u for u in store.uploads()}
         self._round: RoundRecord | None = None
-        self._inbox: UploadInbox | None = None
+        self._stack: UpdateStack | None = None
         self._round_uploads: list[UploadRecord] = []
         self._pending: list[UploadRecord] = []
         if self.settings.mode == "sync":
@@ -156,6 +174,45 @@ class Coordinator:
         else:
             self._pending = store.uploads(pending=True)
             self._maybe_aggregate_async(now)
+
+    # -- counters ---------------------------------------------------------------------
+
+    @property
+    def accepted(self) -> int:
+        """Uploads accepted, over the state folder's life."""
+        with self._lock:
+            return self._counts.get("accepted", 0)
+
+    @property
+    def duplicates(self) -> int:
+        """Copies and retries answered as duplicates."""
+        with self._lock:
+            return self._counts.get("duplicates", 0)
+
+    @property
+    def refusals(self) -> dict[str, int]:
+        """Refused requests by reason (an ``errors.REFUSALS`` code, or
+        ``client_disconnected``)."""
+        with self._lock:
+            return {
+                k.removeprefix("refused."): v
+                for k, v in sorted(self._counts.items())
+                if k.startswith("refused.")
+            }
+
+    @property
+    def rejected(self) -> int:
+        """Refused requests in all."""
+        return sum(self.refusals.values())
+
+    def count_refusal(self, code: str) -> None:
+        """Count one refused request (persisted)."""
+        self._bump(f"refused.{code}")
+
+    def _bump(self, name: str) -> None:
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + 1
+            self.store.bump(name)
 
     # -- models -----------------------------------------------------------------------
 
@@ -203,12 +260,16 @@ class Coordinator:
     def validate(self, upload: Upload) -> int:
         """Check an upload as the module docstring says; return its staleness.
 
-        Raises ``UnknownBaseVersion``, ``StaleUpdate`` (too stale), ``IncompatibleUpdate``,
-        ``UpdateOutOfBounds`` or ``ValueError`` (experience weight).
+        Raises ``OutOfRange`` (experience weight), ``UnknownBaseVersion``, ``StaleUpdate``
+        (too stale), ``IncompatibleUpdate`` or ``UpdateOutOfBounds``.
         """
         who = f"client {upload.client}"
-        if not math.isfinite(upload.experience) or upload.experience <= 0:
-            raise ValueError(f"{who}: experience weight must be finite and > 0")
+        most = self.settings.max_experience
+        if not (math.isfinite(upload.experience) and 0 < upload.experience <= most):
+            raise OutOfRange(
+                f"{who}: experience weight {upload.experience!r} must be finite, > 0 and "
+                f"at most {most:g} (federation.server.max_experience)"
+            )
         with self._lock:
             current = self.version
             known = upload.base_version in self.model_checksums
@@ -229,8 +290,8 @@ class Coordinator:
             check_compatible(base, upload.arrays)
         except ValueError as err:
             raise type(err)(f"{who}: {err}") from err
-        delta = _l2({k: upload.arrays[k].astype(np.float64) - base[k] for k in base})
-        bound = self.settings.max_update_ratio * max(_l2(base), 1e-12)
+        delta = _l2_distance(upload.arrays, base)
+        bound = self.settings.max_update_ratio * max(self._norm(upload.base_version, base), 1e-12)
         if delta > bound:
             raise UpdateOutOfBounds(
                 f"{who}: update norm {delta:.4g} exceeds {self.settings.max_update_ratio:g} x "
@@ -238,13 +299,23 @@ class Coordinator:
             )
         return staleness
 
+    def _norm(self, version: int, model: NamedArrays) -> float:
+        with self._lock:
+            norm = self._norms.get(version)
+        if norm is None:
+            norm = _l2(model)
+            with self._lock:
+                self._norms[version] = norm
+        return norm
+
     # -- uploads ----------------------------------------------------------------------
 
     def offer(self, upload: Upload, now: float) -> Decision:
         """Validate, deduplicate and accept one upload; close the round if it completes it.
 
         Raises the ``validate`` errors, ``ConflictingUpload`` for a key another client
-        used, ``StaleUpdate`` for a closed or future round and ``NotSelected``.
+        used, ``StaleUpdate`` for a closed or future round and ``NotSelected``; each refusal
+        is counted by its reason.
         """
         try:
             with self._lock:
@@ -262,7 +333,7 @@ class Coordinator:
                 if self.settings.mode == "sync":
                     self._check_round(upload)
                     if upload.client in self._inbox_clients():
-                        self.duplicates += 1
+                        self._bump("duplicates")
                         return Decision("duplicate", upload.round_id, self.version, staleness)
                 rec = UploadRecord(
                     seq=self.store.next_upload_seq(),
@@ -275,9 +346,9 @@ class Coordinator:
                     received=now,
                     used_in=None,
                 )
-                self.store.add_upload(rec, upload.arrays)
+                self.store.add_upload(rec, upload.arrays)  # counts it, in the same commit
                 self._keys[rec.idem_key] = rec
-                self.accepted += 1
+                self._counts["accepted"] = self._counts.get("accepted", 0) + 1
                 round_id = rec.round_id
                 if self.settings.mode == "sync":
                     self._take(rec, upload.arrays)
@@ -286,9 +357,8 @@ class Coordinator:
                     self._pending.append(rec)
                     self._maybe_aggregate_async(now)
                 return Decision("accepted", round_id, self.version, staleness)
-        except ValueError:
-            with self._lock:
-                self.rejected += 1
+        except ValueError as err:
+            self.count_refusal(refusal_code(err))
             raise
 
     def _duplicate_of(self, upload: Upload) -> Decision | None:
@@ -300,7 +370,7 @@ class Coordinator:
                 f"client {upload.client}: idempotency key {upload.key!r} was already used by "
                 f"client {rec.client}"
             )
-        self.duplicates += 1
+        self._bump("duplicates")
         return Decision("duplicate", rec.round_id, self.version, self.version - rec.base_version)
 
     def _check_round(self, upload: Upload) -> None:
@@ -328,19 +398,17 @@ class Coordinator:
         return {u.client for u in self._round_uploads}
 
     def _take(self, rec: UploadRecord, arrays: NamedArrays) -> None:
-        assert self._inbox is not None and rec.round_id is not None
-        self._inbox.offer(
-            self._index[rec.client], rec.round_id, arrays, rec.experience, rec.idem_key
-        )
+        assert self._stack is not None and self._round is not None
+        self._stack.put(self._round.selected.index(rec.client), arrays, rec.experience)
         self._round_uploads.append(rec)
 
     def _restore_round(self, now: float) -> None:
         rounds = self.store.rounds()
         open_rounds = [r for r in rounds if r.status == "open"]
         if open_rounds:
-            self._round = open_rounds[-1]
-            self._inbox = UploadInbox(self._round.round_id, reference=self.global_model)
-            for rec in self.store.uploads(round_id=self._round.round_id):
+            rnd = open_rounds[-1]
+            self._enter_round(rnd)
+            for rec in self.store.uploads(round_id=rnd.round_id):
                 self._take(rec, self.store.load_upload(rec.seq))
             self._maybe_close(now)
         else:
@@ -369,7 +437,9 @@ class Coordinator:
 
     def _enter_round(self, rnd: RoundRecord) -> None:
         self._round = rnd
-        self._inbox = UploadInbox(rnd.round_id, reference=self.global_model)
+        if self._stack is None or self._stack.capacity < len(rnd.selected):
+            self._stack = UpdateStack(self.layout, len(rnd.selected))
+        self._stack.clear()  # the rows are reused round after round
         self._round_uploads = []
 
     def tick(self, now: float) -> None:
@@ -379,16 +449,16 @@ class Coordinator:
                 self._maybe_close(now)
 
     def _maybe_close(self, now: float) -> None:
-        rnd, inbox = self._round, self._inbox
-        assert rnd is not None and inbox is not None
+        rnd, uploads = self._round, self._stack
+        assert rnd is not None and uploads is not None
         complete = set(rnd.selected) <= self._inbox_clients()
         if not complete and now < rnd.deadline:
             return
-        n = len(inbox)
+        n = len(self._round_uploads)
         used = [u.seq for u in self._round_uploads]
         nxt = rnd.round_id + 1
         if n >= self.settings.quorum:
-            new = aggregate(self.cfg.strategy, inbox.updates(), trim_ratio=self.cfg.trim_ratio)
+            new = aggregate(self.cfg.strategy, uploads.stacked(), trim_ratio=self.cfg.trim_ratio)
             version = self.version + 1
             digest = self._write_model(version, new)
             how = "all selected" if complete else "deadline with quorum"
@@ -462,6 +532,7 @@ class Coordinator:
                 "accepted": self.accepted,
                 "duplicates": self.duplicates,
                 "rejected": self.rejected,
+                "refused": self.refusals,
                 "round": None,
                 "pending": len(self._pending),
             }

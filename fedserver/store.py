@@ -2,7 +2,7 @@
 
 Layout of a state folder::
 
-    ledger.sqlite        rounds, accepted uploads, published models, settings (WAL mode)
+    ledger.sqlite        rounds, accepted uploads, published models, settings, counters (WAL)
     models/v000007.safetensors    every published global model, float32, never rewritten
     uploads/<seq>.safetensors     every accepted upload, float32, until the folder is pruned
 
@@ -10,12 +10,19 @@ Order of writes, so that ``kill -9`` at any instant loses nothing that was ackno
 an upload's file is written and fsynced before its ledger row commits, and the server
 answers only after the commit; a model's file is written before the one transaction that
 records it, closes its round and opens the next. A crash between the two leaves an
-orphan file that the next run overwrites or ignores, never a row without its file.
+orphan file that the next run overwrites or ignores, never a row without its file; a
+temporary file of a write that never finished (``.*.tmp``) is deleted when the folder is
+opened.
+
+Counters (accepted uploads, duplicates, refusals by reason) live in the ledger too: the
+accepted count commits with its upload; the others commit on their own (WAL, synchronous
+NORMAL: they survive ``kill -9``, and a power cut may lose the last few).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import sqlite3
 import threading
 from collections.abc import Iterator, Sequence
@@ -27,6 +34,8 @@ from fedserver.codec import load_file, save_file
 from fedserver.weights import NamedArrays
 
 __all__ = ["ModelRecord", "RoundRecord", "Store", "UploadRecord"]
+
+log = logging.getLogger("fedserver")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -47,6 +56,7 @@ CREATE TABLE IF NOT EXISTS rounds (
     new_version INTEGER,
     note TEXT NOT NULL DEFAULT ''
 );
+CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS uploads (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
     client TEXT NOT NULL,
@@ -121,10 +131,57 @@ class Store:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
+        # Counters that commit on their own: no fsync per refusal (a flood of refusals must
+        # not become a flood of disk flushes). Same lock, so never two writers at once.
+        self._counts_db = sqlite3.connect(
+            state_dir / "ledger.sqlite", isolation_level=None, check_same_thread=False
+        )
+        self._counts_db.execute("PRAGMA synchronous=NORMAL")
+        self._seed_counters()
+        self.swept = self._sweep_temporaries()
+        """Temporary files of unfinished writes deleted when the folder was opened."""
 
     def close(self) -> None:
         with self._lock:
+            self._counts_db.close()
             self._db.close()
+
+    def _sweep_temporaries(self) -> list[Path]:
+        """Delete the ``.NAME.XXXX.tmp`` files ``write_atomic`` leaves when killed mid-write."""
+        swept = []
+        for folder in (self.state_dir, self.models_dir, self.uploads_dir):
+            for path in folder.glob(".*.tmp"):
+                path.unlink(missing_ok=True)
+                swept.append(path)
+        if swept:
+            log.info("deleted %d temporary files of unfinished writes", len(swept))
+        return swept
+
+    # -- counters ---------------------------------------------------------------------
+
+    def _seed_counters(self) -> None:
+        """A ledger from before the counters: accepted = the uploads it holds."""
+        with self._lock:
+            row = self._db.execute("SELECT value FROM counters WHERE name = 'accepted'").fetchone()
+            if row is None:
+                self._db.execute(
+                    "INSERT INTO counters (name, value) SELECT 'accepted', COUNT(*) FROM uploads"
+                )
+
+    def bump(self, name: str, by: int = 1) -> None:
+        """Add ``by`` to counter ``name`` (its own commit, synchronous NORMAL)."""
+        with self._lock:
+            self._counts_db.execute(
+                "INSERT INTO counters (name, value) VALUES (?, ?) "
+                "ON CONFLICT(name) DO UPDATE SET value = value + excluded.value",
+                (name, by),
+            )
+
+    def counters(self) -> dict[str, int]:
+        """Every counter by name."""
+        with self._lock:
+            rows = self._db.execute("SELECT name, value FROM counters ORDER BY name").fetchall()
+        return {str(n): int(v) for n, v in rows}
 
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
@@ -246,7 +303,8 @@ class Store:
         return self.uploads_dir / f"{seq:08d}.safetensors"
 
     def add_upload(self, rec: UploadRecord, arrays: NamedArrays) -> None:
-        """Persist an accepted upload: its file first, then its ledger row (one commit)."""
+        """Persist an accepted upload: its file first, then its ledger row and the accepted
+        counter (one commit)."""
         with self._lock:
             save_file(self.upload_path(rec.seq), arrays)
             with self.transaction() as db:
@@ -264,6 +322,7 @@ class Store:
                         rec.received,
                     ),
                 )
+                db.execute("UPDATE counters SET value = value + 1 WHERE name = 'accepted'")
 
     def mark_used(self, db: sqlite3.Connection, seqs: Sequence[int], version: int) -> None:
         db.executemany("UPDATE uploads SET used_in = ? WHERE seq = ?", [(version, s) for s in seqs])

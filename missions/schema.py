@@ -364,7 +364,18 @@ class FedServer(_Section):
     max_update_ratio: PositiveFloat = 1.0
     """Largest accepted ||update - base|| / ||base|| (L2 over all tensors)."""
     max_body_bytes: Annotated[int, Field(ge=1024)] = 16 * 1024 * 1024
-    """Largest accepted request body (and decompressed model), bytes."""
+    """Largest accepted request body, bytes (a body is also refused when it is larger than
+    the model it claims to be could be, whatever this says)."""
+    max_experience: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1e9
+    """Largest accepted experience weight (``X-Experience``, environment steps)."""
+    body_timeout_s: PositiveFloat = 30.0
+    """Seconds an upload's body may take to arrive, and an upload may wait for a slot."""
+    max_uploads_per_client: Annotated[int, Field(ge=1)] = 2
+    """Uploads one client may have in progress at once; more are refused 429."""
+    max_uploads_in_flight: Annotated[int, Field(ge=1)] = 4
+    """Uploads whose bodies are read or decoded at once, all clients together; more wait."""
+    max_concurrent_decodes: Annotated[int, Field(ge=1)] = 2
+    """Uploads decoded and checked at once (CPU work, a model's memory each)."""
     selection_seed: int = 0
     """Seed of the per-round draw of participants; a restart draws the same UAVs."""
     keep_models: Annotated[int, Field(ge=1)] | None = None

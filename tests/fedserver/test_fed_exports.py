@@ -33,6 +33,8 @@ def test_errors_are_value_errors() -> None:
         "UnknownBaseVersion",
         "NotSelected",
         "UpdateOutOfBounds",
+        "BodyTooLarge",
+        "OutOfRange",
     )
     for name in names:
         error = getattr(fedserver, name)

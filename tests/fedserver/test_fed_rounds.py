@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fedhelpers import nudged, small_model
 
-from fedserver.errors import NotSelected, StaleUpdate, TooStale, UnknownBaseVersion
+from fedserver.errors import NotSelected, OutOfRange, StaleUpdate, TooStale, UnknownBaseVersion
 from fedserver.rounds import Coordinator, Upload, select_clients
 from fedserver.store import Store
 from fedserver.strategy import fedavg
@@ -132,3 +133,50 @@ def test_settled_upload_files_go_and_keep_models_prunes_old_versions(tmp_path: P
     assert (
         restarted.offer(upload("uav1", 0.001, round_id=0, base=0), now=1012.0).status == "duplicate"
     )
+
+
+@pytest.mark.parametrize("experience", [1e308, float("inf"), float("nan"), 0.0, -1.0, 2e9])
+def test_an_experience_weight_out_of_range_is_refused(tmp_path: Path, experience: float) -> None:
+    coord = coordinator(tmp_path)
+    bad = dataclasses.replace(upload("uav1", 0.01), experience=experience)
+
+    with pytest.raises(OutOfRange, match="max_experience"):
+        coord.offer(bad, now=1000.5)
+
+    assert coord.accepted == 0 and coord.refusals == {"bad_request": 1}
+
+
+def test_counters_are_in_the_ledger_and_survive_a_restart(tmp_path: Path) -> None:
+    coord = coordinator(tmp_path)
+    coord.offer(upload("uav1", 0.01), now=1000.5)
+    coord.offer(upload("uav1", 0.01), now=1000.6)  # the same key again: a duplicate
+    with pytest.raises(UnknownBaseVersion):
+        coord.offer(upload("uav2", 0.01, base=9), now=1000.7)
+    coord.count_refusal("unauthorized")
+
+    restarted = coordinator(tmp_path, now=1001.0)
+
+    assert (restarted.accepted, restarted.duplicates) == (1, 1)
+    assert restarted.refusals == {"unauthorized": 1, "unknown_base_version": 1}
+    assert restarted.rejected == 2
+
+
+def test_temporary_files_of_a_killed_write_are_swept_when_the_folder_opens(
+    tmp_path: Path,
+) -> None:
+    coord = coordinator(tmp_path)
+    coord.store.close()
+    state = tmp_path / "state"
+    orphans = [
+        state / "models" / ".v000001.safetensors.k2j3h4.tmp",
+        state / "uploads" / ".00000001.safetensors.a8b9c0.tmp",
+        state / ".ready.json.tmp",
+    ]
+    for path in orphans:
+        path.write_bytes(b"half a file")
+    kept = state / "models" / "v000000.safetensors"
+
+    store = Store(state)
+
+    assert sorted(store.swept) == sorted(orphans)
+    assert not any(p.exists() for p in orphans) and kept.exists()

@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from fedserver import IncompatibleUpdate, NamedArrays, aggregate, fedavg, median, trimmed_mean
+from fedserver.strategy import UpdateStack, stack
+from fedserver.weights import Layout
 
 
 def _model(value: float, dtype: type = np.float32) -> NamedArrays:
@@ -205,3 +207,99 @@ def test_inputs_are_not_modified() -> None:
 
     np.testing.assert_array_equal(a["actor.0.bias"], np.full(2, 1.0, np.float32))
     np.testing.assert_array_equal(b["actor.0.bias"], np.full(2, 3.0, np.float32))
+
+
+# -- the issue "fedserver under attack": overflow, stacked rows, bit-identical sorts ------
+
+
+def test_fedavg_with_weights_near_the_float_maximum_is_the_mean() -> None:
+    # Σ n_i overflowed to inf and every share became 0: an all-zero model.
+    a, b = _model(1.0), _model(3.0)
+
+    out = fedavg([(a, 1e308), (b, 1e308)])
+    lopsided = fedavg([(a, 1.7e308), (b, 1e-300)])
+
+    np.testing.assert_array_equal(out["actor.0.weight"], np.full((2, 3), 2.0, np.float32))
+    np.testing.assert_array_equal(lopsided["actor.0.bias"], np.full(2, 1.0, np.float32))
+
+
+def test_fedavg_shares_are_unchanged_by_the_power_of_two_scaling() -> None:
+    rng = np.random.default_rng(3)
+    models = [{"w": rng.normal(size=1000).astype(np.float64)} for _ in range(7)]
+    weights = [float(w) for w in rng.integers(1, 10**6, size=7)]
+
+    out = fedavg(list(zip(models, weights, strict=True)))
+
+    total = sum(weights)
+    expected = sum(m["w"] * (w / total) for m, w in zip(models, weights, strict=True))
+    np.testing.assert_allclose(out["w"], expected, rtol=1e-13)
+
+
+def _random_updates(n: int, dtype: type, seed: int = 0) -> list[tuple[NamedArrays, float]]:
+    rng = np.random.default_rng(seed)
+    return [
+        (
+            {
+                "a": (rng.normal(size=(40, 30)) * 10.0 ** rng.integers(-3, 4)).astype(dtype),
+                "b": rng.normal(size=7).astype(dtype),
+                "c": np.array(rng.normal(), dtype),
+            },
+            float(rng.integers(1, 1000)),
+        )
+        for _ in range(n)
+    ]
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 10, 37])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_median_and_trimmed_mean_are_the_textbook_definitions_bit_for_bit(
+    n: int, dtype: type
+) -> None:
+    # float64 inputs make any reordering of the trimmed sum visible.
+    updates = _random_updates(n, dtype, seed=n)
+    for name in ("a", "b", "c"):
+        values = np.stack([u[name].astype(np.float64) for u, _ in updates])
+        ordered = np.sort(values, axis=0)
+        cut = min(int(0.2 * n + 1e-9), (n - 1) // 2)
+
+        med = median(updates)[name]
+        trim = trimmed_mean(updates, 0.2)[name]
+
+        np.testing.assert_array_equal(med, np.median(values, axis=0).astype(dtype))
+        np.testing.assert_array_equal(trim, ordered[cut : n - cut].mean(axis=0).astype(dtype))
+        assert med.shape == updates[0][0][name].shape and med.dtype == dtype
+
+
+@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean"])
+def test_a_stack_aggregates_to_the_same_bits_as_its_list(strategy: str) -> None:
+    updates = _random_updates(9, np.float32)
+
+    from_list = aggregate(strategy, updates)
+    from_stack = aggregate(strategy, stack(updates))
+
+    for name in from_list:
+        np.testing.assert_array_equal(from_stack[name], from_list[name])
+
+
+def test_an_update_stack_fills_slots_in_any_order_and_reads_them_in_slot_order() -> None:
+    updates = _random_updates(4, np.float32)
+    rows = UpdateStack(Layout.of(updates[0][0]), capacity=5)
+
+    for slot in (3, 0, 2):  # arrival order; slot 1 never arrives, slot 4 is spare
+        rows.put(slot, *updates[slot])
+    out = fedavg(rows.stacked())
+
+    expected = fedavg([updates[0], updates[2], updates[3]])
+    np.testing.assert_array_equal(out["a"], expected["a"])
+    assert len(rows) == 3
+    rows.clear()
+    assert len(rows) == 0
+
+
+@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean"])
+def test_a_non_finite_value_in_a_stack_is_refused_naming_it(strategy: str) -> None:
+    updates = _random_updates(4, np.float32)
+    updates[2][0]["b"][3] = np.inf
+
+    with pytest.raises(IncompatibleUpdate, match=r"update 2 .*'b' has 1 non-finite"):
+        aggregate(strategy, stack(updates))
