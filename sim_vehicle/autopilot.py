@@ -1399,9 +1399,9 @@ class Autopilot:
             if self.flavour == "ardupilot" and self.pos_enu[2] < self._rtl_up - ARRIVED_TOLERANCE:
                 # ArduCopter climbs to RTL_ALT first, straight up, then flies home.
                 climb = np.array([self._hold_enu[0], self._hold_enu[1], self._rtl_up])
-                return self._toward(climb, limit, self._climb_speed)
+                return self._toward(climb, limit, self._climb_speed, share=1.0)
             home = np.array([self.home_enu[0], self.home_enu[1], self._rtl_up])
-            return self._toward(home, self._rtl_speed(limit), self._climb_speed)
+            return self._toward(home, self._rtl_speed(limit), self._climb_speed, share=1.0)
         if behaviour is Behaviour.GUIDED:
             if self._setpoint_vel_enu is not None:
                 return _limit(self._setpoint_vel_enu, limit, self._climb_speed)
@@ -1452,23 +1452,26 @@ class Autopilot:
             return -min(down, (1500 - dead - throttle) / span * down)
         return 0.0
 
-    def _toward(self, target_enu: FloatArray, horizontal: float, vertical: float) -> FloatArray:
+    def _toward(
+        self, target_enu: FloatArray, horizontal: float, vertical: float, share: float = 0.5
+    ) -> FloatArray:
         """Velocity toward a position: ArduCopter's square-root controller, which plans
-        with half its acceleration and jerk limits so that the jerk-limited velocity
-        (``_shape``) arrives without overshoot (AC_PosControl's shape_pos_vel_accel);
-        P = 1 near the target. PX4 here: P = 1."""
+        with ``share`` of its acceleration and jerk limits so that the jerk-limited
+        velocity (``_shape``) arrives without overshoot (half, as AC_PosControl's
+        shape_pos_vel_accel, for holds and the takeoff; all of it for RTL's legs, as its
+        waypoint planner brakes at WPNAV_ACCEL); P = 1 near the target. PX4 here: P = 1."""
         if self.flavour != "ardupilot":
             return _toward(self.pos_enu, target_enu, horizontal, vertical)
         error = target_enu - self.pos_enu
         out = np.zeros(3)
         distance = float(np.hypot(error[0], error[1]))
         accel_xy, accel_z = self._accel_xy, self._accel_z
-        gain_xy = min(HOLD_GAIN, 0.5 * self.param("PSC_JERK_XY") / accel_xy)
-        gain_z = min(HOLD_GAIN, 0.5 * self.param("PSC_JERK_Z") / accel_z)
+        gain_xy = min(HOLD_GAIN, share * self.param("PSC_JERK_XY") / accel_xy)
+        gain_z = min(HOLD_GAIN, share * self.param("PSC_JERK_Z") / accel_z)
         if distance > 0:
-            speed = _sqrt_controller(distance, gain_xy, 0.5 * accel_xy)
+            speed = _sqrt_controller(distance, gain_xy, share * accel_xy)
             out[:2] = error[:2] * min(speed, horizontal) / distance
-        climb = _sqrt_controller(float(error[2]), gain_z, 0.5 * accel_z)
+        climb = _sqrt_controller(float(error[2]), gain_z, share * accel_z)
         out[2] = float(np.clip(climb, -vertical, vertical))
         return out
 

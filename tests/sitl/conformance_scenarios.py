@@ -36,6 +36,12 @@ VELOCITY_MASK = 0x0DC7
 """SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only (ArduPilot's own)."""
 
 
+EXTRAPOLATION_S = 0.3
+"""Vehicle seconds the clock may run past the newest stamp while stamped streams flow..."""
+STREAM_GAP_WALL_S = 1.0
+"""... for this many wall seconds after it; then the vehicle went quiet, and it runs on."""
+
+
 class NoAnswer(AssertionError):
     """The vehicle did not do what a scenario waited for within its vehicle-time limit."""
 
@@ -60,6 +66,7 @@ class Gcs:
         self.wall_end = time.monotonic() + wall_limit
         self._stamp = 0.0
         self._stamp_wall = time.monotonic()
+        self._streamed = False
         self._next_heartbeat = 0.0
         self.arrivals: dict[str, list[float]] = defaultdict(list)
         """Message type -> vehicle times of arrival."""
@@ -78,13 +85,20 @@ class Gcs:
 
     @property
     def now(self) -> float:
-        """Vehicle seconds since boot, as best known."""
-        return self._stamp + (time.monotonic() - self._stamp_wall) * self.speedup
+        """Vehicle seconds since boot, as best known: the newest stamp, run on at the
+        speedup. While stamped streams flow (a stamp every 0.25 s at most), it runs on by
+        EXTRAPOLATION_S at most: a host stall that holds the vehicle's clock back (sim_vehicle
+        shares this process) must not move ours ahead of it."""
+        wall = time.monotonic() - self._stamp_wall
+        ahead = wall * self.speedup
+        if self._streamed and wall < STREAM_GAP_WALL_S:
+            ahead = min(ahead, EXTRAPOLATION_S)
+        return self._stamp + ahead
 
     def _restamp(self, vehicle_s: float) -> None:
-        # Only forwards: a late message must not move the clock back.
-        if vehicle_s >= self.now - 0.5 or vehicle_s > self._stamp:
-            self._stamp = max(self._stamp, vehicle_s)
+        # The vehicle's own time: an older stamp (a late message) changes nothing.
+        if vehicle_s >= self._stamp:
+            self._stamp = vehicle_s
             self._stamp_wall = time.monotonic()
 
     # -- receiving --------------------------------------------------------------------
@@ -118,6 +132,7 @@ class Gcs:
             return
         stamp = getattr(msg, "time_boot_ms", None)
         if stamp is not None:
+            self._streamed = True
             self._restamp(stamp / 1000.0)
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             self._restamp(msg.ts1 / 1e9)
@@ -665,10 +680,12 @@ def _speeds(gcs: Gcs) -> tuple[list[tuple[float, float]], Callable[[], None]]:
 
 
 def _climb(gcs: Gcs, seconds: float, tick: Callable[[], None] | None = None) -> float:
-    start = gcs.now
-    up0 = gcs.local()[2]
+    """Mean m/s up over ``seconds``, from the positions' own timestamps."""
+    samples, stop = track(gcs)
     gcs.run_for(seconds, 0.2, tick)
-    return (gcs.local()[2] - up0) / (gcs.now - start)
+    stop()
+    (t0, _, _, up0), (t1, _, _, up1) = samples[0], samples[-1]
+    return (up1 - up0) / (t1 - t0)
 
 
 def mode_changes(gcs: Gcs) -> ModeChanges:
