@@ -176,6 +176,8 @@ class Agent:
         neighbours the vehicle's own payload reports."""
         self.link = link
         self.swarm = swarm
+        if swarm is not None:
+            swarm.attach(self.swarm_state)
         self._progress = progress
         self._ready_deadline = math.inf
         self._waiting_since = time.monotonic()
@@ -548,12 +550,13 @@ class Agent:
                 safety.max_accel,
                 self.mission.swarm.uav_radius + safety.obstacle_margin,
             )
-        neighbours = tel.neighbours
+        neighbours, moving = tel.neighbours, tel.neighbour_velocities
         if self.swarm is not None:
-            neighbours = np.vstack([neighbours, self.swarm.neighbours()])
+            shared, shared_vel = self.swarm.neighbours()
+            neighbours, moving = np.vstack([neighbours, shared]), np.vstack([moving, shared_vel])
         if safety.separation_rule and neighbours.shape[0] > 0 and tel.pos_enu is not None:
             positions = np.vstack([tel.pos_enu[None, :], neighbours])
-            actions = np.concatenate([chosen, np.full(neighbours.shape[0], STAY)])
+            actions = np.concatenate([chosen, _intended_actions(moving, ep.speed)])
             chosen = separation_filter(
                 positions,
                 actions,
@@ -565,6 +568,19 @@ class Agent:
         if int(chosen[0]) != action:
             self._intervene("safety_rule", f"action {action} -> {int(chosen[0])}")
         return int(chosen[0])
+
+    def swarm_state(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """This vehicle's position and its intended velocity, for the other companions:
+        the velocity it commands while it does, else the one it flies (a landing)."""
+        tel = self.link.telemetry()
+        if tel.pos_enu is None:
+            return None
+        with self._shared.lock:
+            commanding = self._shared.commanding
+            velocity = self._shared.velocity.copy()
+        if not commanding:
+            velocity = tel.vel_enu if tel.vel_enu is not None else np.zeros(3)
+        return tel.pos_enu, velocity
 
     def _readings(self, tel: Telemetry) -> LiveReadings:
         if self.virtual_gas is not None and tel.pos_enu is not None:
@@ -768,6 +784,19 @@ class Agent:
         if self._log is not None:
             self._log.write(json.dumps(record, default=_jsonable) + "\n")
             self._log.flush()
+
+
+def _intended_actions(velocities: np.ndarray, speed: float) -> np.ndarray:
+    """(m,) the move each neighbour is on from its (m, 3) velocity: the action best aligned
+    with it, or stay below a quarter of the mission's speed (how the separation rule
+    predicts the others, as training knows their actions)."""
+    v = np.asarray(velocities, dtype=np.float64).reshape(-1, 3)
+    norm = np.linalg.norm(v, axis=1)
+    moving = norm >= 0.25 * speed
+    actions = np.full(v.shape[0], STAY, dtype=np.int64)
+    if moving.any():
+        actions[moving] = best_direction(v[moving] / norm[moving, None])
+    return actions
 
 
 def _latest_reason(texts: tuple[str, ...]) -> str:

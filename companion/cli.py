@@ -377,14 +377,8 @@ def _swarm_link(args: argparse.Namespace, link: VehicleLink, mission: Mission) -
         _check_url("pymavlink", url)
     link.wait_autopilot(args.ready_timeout)
     origin = mission.area.origin
-
-    def position() -> np.ndarray | None:
-        return link.telemetry().pos_enu
-
     frame = GeodeticFrame(origin.lat, origin.lon, origin.alt)
-    return SwarmLink(
-        args.swarm_listen, args.swarm_peer, frame, int(link.target_system or 1), position
-    )
+    return SwarmLink(args.swarm_listen, args.swarm_peer, frame, int(link.target_system or 1))
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:

@@ -203,6 +203,8 @@ class Telemetry:
     nearest_clearance: float | None
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(m, 3) ENU positions of the other swarm members heard."""
+    neighbour_velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(m, 3) their ENU velocities, m/s, in ``neighbours`` order (zeros where not reported)."""
     statustext: tuple[str, ...] = ()
     prearm_ok: bool | None = None
     """The autopilot's pre-arm checks pass (SYS_STATUS bit ``PREARM_CHECK``); None when it
@@ -352,6 +354,9 @@ class LinkState:
                 else np.array(dec.nearest_offset),
                 nearest_clearance=None if dec is None else dec.nearest_clearance,
                 neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
+                neighbour_velocities=np.zeros((0, 3))
+                if dec is None
+                else np.array(dec.neighbour_velocities),
                 statustext=tuple(self._texts[-20:]),
                 prearm_ok=self._prearm,
             )

@@ -2,11 +2,12 @@
 
 A vehicle's autopilot knows nothing of the other UAVs (a real SITL or flight controller has
 no ADSB of its swarm), so the companions tell each other: each sends its own vehicle's
-position as ``ADSB_VEHICLE`` (the payload contract, docs/payload.md: ``ICAO_address`` = the
-system id, geometric altitude) to every peer a few times a second, and reads theirs with the
-same ``PayloadDecoder`` that reads the simulator's neighbours. A peer not heard for
-``stale_s`` wall seconds is forgotten. The separation rule then sees the same neighbours it
-sees in training.
+position and the velocity it commands (its intended move) as ``ADSB_VEHICLE`` (the payload
+contract, docs/payload.md: ``ICAO_address`` = the system id, geometric altitude, heading and
+speeds) to every peer a few times a second, and reads theirs with the same
+``PayloadDecoder`` that reads the simulator's neighbours. A peer not heard for ``stale_s``
+wall seconds is forgotten. The separation rule then sees what it sees in training: where
+the others are and where they are going.
 
 Any MAVLink-capable network carries it: a mesh radio, a ground network, or loopback for
 SITLs (``--swarm-listen udpin:0.0.0.0:15501 --swarm-peer udpout:10.0.0.2:15501 ...``).
@@ -40,21 +41,20 @@ class SwarmLink:
         peers: Sequence[str],
         frame: GeodeticFrame,
         system_id: int,
-        position: Callable[[], np.ndarray | None],
         *,
         rate_hz: float = 5.0,
         stale_s: float = 3.0,
     ) -> None:
         """``listen``: a pymavlink URL this companion reads (``udpin:HOST:PORT``);
-        ``peers``: one URL per other companion (``udpout:HOST:PORT``); ``position``: this
-        vehicle's (3,) ENU position now, or None when unknown (nothing is sent then)."""
+        ``peers``: one URL per other companion (``udpout:HOST:PORT``). It listens at once
+        and sends once ``attach`` gives it this vehicle's state."""
         if not 0 < system_id < 256:
             raise ValueError(f"system_id must be 1..255, got {system_id}")
         self.frame = frame
         self.system_id = system_id
         self.rate_hz = rate_hz
         self.stale_s = stale_s
-        self._position = position
+        self._state: Callable[[], tuple[np.ndarray, np.ndarray] | None] = lambda: None
         self._rx = mavutil.mavlink_connection(listen, source_system=system_id, source_component=191)
         self._tx = [
             mavutil.mavlink_connection(url, source_system=system_id, source_component=191)
@@ -74,13 +74,22 @@ class SwarmLink:
         for thread in self._threads:
             thread.start()
 
-    def neighbours(self) -> np.ndarray:
-        """(m, 3) ENU positions of the peers heard within ``stale_s``."""
+    def neighbours(self) -> tuple[np.ndarray, np.ndarray]:
+        """(m, 3) ENU positions and (m, 3) velocities of the peers heard within ``stale_s``."""
         now = time.monotonic()
         with self._lock:
             ids = self._decoder.neighbour_ids
-            fresh = [now - self._heard.get(int(i), -np.inf) <= self.stale_s for i in ids]
-            return np.asarray(self._decoder.neighbours)[np.array(fresh, dtype=bool)].reshape(-1, 3)
+            fresh = np.array(
+                [now - self._heard.get(int(i), -np.inf) <= self.stale_s for i in ids], dtype=bool
+            )
+            positions = np.asarray(self._decoder.neighbours)[fresh].reshape(-1, 3)
+            velocities = np.asarray(self._decoder.neighbour_velocities)[fresh].reshape(-1, 3)
+        return positions, velocities
+
+    def attach(self, state: Callable[[], tuple[np.ndarray, np.ndarray] | None]) -> None:
+        """What to send: this vehicle's (3,) ENU position and (3,) ENU velocity (the one it
+        commands: its intended move), or None while unknown."""
+        self._state = state
 
     @property
     def peers_heard(self) -> list[int]:
@@ -97,13 +106,14 @@ class SwarmLink:
 
     def _publish(self) -> None:
         while not self._stop.wait(1.0 / self.rate_hz):
-            pos = self._position()
-            if pos is None or not np.isfinite(pos).all():
+            state = self._state()
+            if state is None or not (np.isfinite(state[0]).all() and np.isfinite(state[1]).all()):
                 continue
+            pos, vel = state
             for conn in self._tx:
                 try:
                     for msg in encode_neighbours(
-                        conn.mav, pos[None, :], np.array([self.system_id]), self.frame
+                        conn.mav, pos[None, :], np.array([self.system_id]), self.frame, vel[None, :]
                     ):
                         conn.mav.send(msg)
                     self.sent += 1

@@ -73,6 +73,7 @@ _UINT8_MAX = 0xFF
 _UINT16_MAX = 0xFFFF
 _ICAO_MAX = 0xFFFFFF
 _ADSB_VALID = mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE
+_ADSB_VELOCITY = mavlink.ADSB_FLAGS_VALID_HEADING | mavlink.ADSB_FLAGS_VALID_VELOCITY
 
 
 class PayloadError(ValueError):
@@ -276,10 +277,18 @@ def encode_nearest(
 
 
 def encode_neighbours(
-    mav: Any, neighbours_enu: npt.ArrayLike, neighbour_ids: npt.ArrayLike, frame: GeodeticFrame
+    mav: Any,
+    neighbours_enu: npt.ArrayLike,
+    neighbour_ids: npt.ArrayLike,
+    frame: GeodeticFrame,
+    velocities_enu: npt.ArrayLike | None = None,
 ) -> list[Any]:
-    """One ADSB_VEHICLE per neighbour: (m, 3) ENU positions, (m,) ids 0..2^24-1."""
+    """One ADSB_VEHICLE per neighbour: (m, 3) ENU positions, (m,) ids 0..2^24-1, and
+    optionally (m, 3) ENU velocities (m/s; heading and speeds, flagged valid)."""
     pos = points_array(neighbours_enu, 3, "neighbours_enu")
+    vel = None if velocities_enu is None else points_array(velocities_enu, 3, "velocities_enu")
+    if vel is not None and (vel.shape != pos.shape or not np.all(np.isfinite(vel))):
+        raise PayloadError(f"velocities_enu: expected {pos.shape} finite values, got {vel.shape}")
     ids = np.asarray(neighbour_ids)
     if ids.shape != (pos.shape[0],) or (ids.size and ids.dtype.kind not in "iu"):
         raise PayloadError(
@@ -291,7 +300,15 @@ def encode_neighbours(
         raise PayloadError("neighbours_enu: must be finite")
     lla = frame.to_geodetic(pos)
     messages = []
-    for ident, (lat, lon, alt) in zip(ids.tolist(), lla, strict=True):
+    for i, (ident, (lat, lon, alt)) in enumerate(zip(ids.tolist(), lla, strict=True)):
+        heading = hor = ver = 0
+        flags = _ADSB_VALID
+        if vel is not None:
+            ve, vn, vu = (float(v) for v in vel[i])
+            heading = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000
+            hor = min(round(math.hypot(ve, vn) * 100.0), 0xFFFF)
+            ver = max(-0x8000, min(round(vu * 100.0), 0x7FFF))
+            flags |= _ADSB_VELOCITY
         messages.append(
             mav.adsb_vehicle_encode(
                 int(ident),
@@ -299,13 +316,13 @@ def encode_neighbours(
                 round(lon * 1e7),
                 mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC,
                 round(alt * 1000.0),
-                0,
-                0,
-                0,
+                heading,
+                hor,
+                ver,
                 f"UAV{ident}"[:8].encode(),
                 mavlink.ADSB_EMITTER_TYPE_UAV,
                 0,
-                _ADSB_VALID,
+                flags,
                 0,
             )
         )
@@ -386,6 +403,7 @@ class PayloadDecoder:
         self._direction: FloatArray | None = None
         self._body_to_ned = np.eye(3)
         self._neighbours: dict[int, FloatArray] = {}
+        self._neighbour_vel: dict[int, FloatArray] = {}
 
     # The typed values.
 
@@ -437,6 +455,13 @@ class PayloadDecoder:
     def neighbours(self) -> FloatArray:
         """(m, 3) ENU positions of the neighbours, in ``neighbour_ids`` order."""
         rows = [self._neighbours[i] for i in sorted(self._neighbours)]
+        return _frozen(np.array(rows, dtype=np.float64).reshape(-1, 3))
+
+    @property
+    def neighbour_velocities(self) -> FloatArray:
+        """(m, 3) ENU velocities of the neighbours (m/s), in ``neighbour_ids`` order; zeros
+        for a neighbour whose reports carry no valid velocity."""
+        rows = [self._neighbour_vel.get(i, np.zeros(3)) for i in sorted(self._neighbours)]
         return _frozen(np.array(rows, dtype=np.float64).reshape(-1, 3))
 
     @property
@@ -576,6 +601,7 @@ class PayloadDecoder:
         ident = int(msg.ICAO_address)
         if msg.flags & _ADSB_VALID != _ADSB_VALID:
             # No valid position: the neighbour is out (crashed, landed, lost); forget it.
+            self._neighbour_vel.pop(ident, None)
             return self._neighbours.pop(ident, None) is not None
         if msg.altitude_type != mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC:
             return self._reject("neighbour_altitude", f"altitude_type {msg.altitude_type}")
@@ -583,4 +609,12 @@ class PayloadDecoder:
             return self._reject("neighbour_coords", f"lat {msg.lat}, lon {msg.lon} degE7")
         lla = np.array([[msg.lat * 1e-7, msg.lon * 1e-7, msg.altitude * 1e-3]])
         self._neighbours[ident] = self.frame.to_enu(lla)[0]
+        if msg.flags & _ADSB_VELOCITY == _ADSB_VELOCITY:
+            heading = math.radians(msg.heading / 100.0)
+            hor = msg.hor_velocity / 100.0
+            self._neighbour_vel[ident] = np.array(
+                [hor * math.sin(heading), hor * math.cos(heading), msg.ver_velocity / 100.0]
+            )
+        else:
+            self._neighbour_vel.pop(ident, None)
         return True

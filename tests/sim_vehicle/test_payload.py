@@ -312,6 +312,22 @@ def test_neighbour_positions_arrive_within_a_centimetre() -> None:
     np.testing.assert_allclose(decoder.neighbours, positions, atol=0.01)
 
 
+def test_neighbour_velocities_arrive_within_a_centimetre_per_second() -> None:
+    rng = np.random.default_rng(4)
+    positions = rng.uniform(-50, 50, size=(5, 3))
+    velocities = rng.uniform(-3, 3, size=(5, 3))
+    velocities[0] = 0.0  # a hovering neighbour: heading 0, still valid
+
+    decoder = decode(encode_neighbours(sender(), positions, np.arange(1, 6), FRAME, velocities))
+
+    np.testing.assert_allclose(decoder.neighbour_velocities, velocities, atol=0.01)
+    # Without velocities (the simulator's reports), they read as zero: not moving.
+    plain = decode(encode_neighbours(sender(), positions, np.arange(1, 6), FRAME))
+    np.testing.assert_array_equal(plain.neighbour_velocities, np.zeros((5, 3)))
+    with pytest.raises(PayloadError, match="velocities_enu"):
+        encode_neighbours(sender(), positions, np.arange(1, 6), FRAME, velocities[:2])
+
+
 def test_the_geodetic_frame_round_trips_exactly_and_crosses_the_antimeridian() -> None:
     frame = GeodeticFrame(lat=-12.0, lon=179.9999, alt=5.0)
     enu = np.array([[30.0, -20.0, 7.0], [0.0, 0.0, 0.0]])

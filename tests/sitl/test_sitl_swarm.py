@@ -91,7 +91,11 @@ def closest_approach(a: np.ndarray, b: np.ndarray) -> float:
     pb = np.column_stack([np.interp(t, b[:, 0], b[:, i]) for i in (1, 2, 3)])
     flying = (pa[:, 2] > 1.0) & (pb[:, 2] > 1.0)
     assert flying.any()
-    return float(np.min(np.linalg.norm(pa - pb, axis=1)[flying]))
+    d = np.linalg.norm(pa - pb, axis=1)
+    d[~flying] = np.inf
+    i = int(np.argmin(d))
+    print(f"closest {d[i]:.2f} m at wall {t[i] - t0:.1f} s: {pa[i].round(2)} {pb[i].round(2)}")
+    return float(d[i])
 
 
 def test_three_cold_sitls_fly_as_a_swarm_to_the_source_without_colliding(
@@ -151,4 +155,4 @@ def test_a_swarm_link_needs_a_mavlink_system_id(sysid: int) -> None:
     from sim_vehicle.payload import GeodeticFrame
 
     with pytest.raises(ValueError, match="system_id"):
-        SwarmLink("udpin:127.0.0.1:15599", [], GeodeticFrame(*ORIGIN), sysid, lambda: None)
+        SwarmLink("udpin:127.0.0.1:15599", [], GeodeticFrame(*ORIGIN), sysid)
