@@ -427,9 +427,14 @@ def markdown(sitl: Runs | None, sim: Runs) -> str:
     def show(value: Any, unit: str) -> str:
         if isinstance(value, float):
             return f"{value:.2f} {unit}".strip()
-        if isinstance(value, set):
-            value = sorted(value)
-        return f"`{value!r}`"
+        if isinstance(value, (set, frozenset)):
+            return ", ".join(f"`{v}`" for v in sorted(value))
+        if isinstance(value, cs.ParamValue):
+            value = (value.value, value.type)
+        parameter = isinstance(value, tuple) and len(value) == 2  # value, MAV_PARAM_TYPE
+        if parameter and isinstance(value[0], float) and isinstance(value[1], int):
+            return f"{value[0]:g} (type {value[1]})"
+        return "none" if value is None else f"`{value}`"
 
     lines = [
         "| Behaviour | SITL | sim_vehicle | Tolerance | Within |",
