@@ -146,7 +146,9 @@ class Gcs:
         for watch in self.watchers:
             watch(now, msg)
 
-    def run_for(self, vehicle_s: float, every: float = 0.0, tick: Callable[[], None] | None = None):
+    def run_for(
+        self, vehicle_s: float, every: float = 0.0, tick: Callable[[], None] | None = None
+    ) -> None:
         """Pump for ``vehicle_s``, calling ``tick`` first and then every ``every`` seconds."""
         end = self.now + vehicle_s
         next_tick = self.now
@@ -441,8 +443,10 @@ class Parameters:
     """GLOBAL_POSITION_INT per second after PARAM_SET MAV1_POSITION 1."""
 
 
-READ = ("MAV_SYSID", "MAV_GCS_SYSID", "GUID_TIMEOUT", "WPNAV_SPEED", "LAND_SPEED")
-READ += ("MAV1_POSITION", "FENCE_ENABLE", "SYSID_THISMAV", "SR0_POSITION")
+READ = (
+    "MAV_SYSID", "MAV_GCS_SYSID", "GUID_TIMEOUT", "WPNAV_SPEED", "LAND_SPEED",
+    "MAV1_POSITION", "FENCE_ENABLE", "SYSID_THISMAV", "SR0_POSITION",
+)  # fmt: skip
 
 
 def _param(gcs: Gcs, send: Callable[[], None], name: str) -> ParamValue | None:

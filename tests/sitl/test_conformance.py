@@ -195,6 +195,16 @@ def _param(name: str) -> Callable[[Runs], Any]:
     return read
 
 
+def _rate(which: str, kind: str) -> Callable[[Runs], float]:
+    """A message rate after the stream requests (``requested``) or the changes."""
+
+    def read(runs: Runs) -> float:
+        rates: dict[str, float] = getattr(runs.streams, which)
+        return rates[kind]
+
+    return read
+
+
 def _disarm_delay(which: str) -> Callable[[Runs], float]:
     def read(runs: Runs) -> float:
         landing: cs.Landing = getattr(runs.flight, which)
@@ -253,7 +263,7 @@ CHECKS = (
         "s",
     ),
     *(
-        Check(f"asked: {kind}", lambda r, k=kind: r.streams.requested[k], hz, _rel(hz, 0.1), "Hz")
+        Check(f"asked: {kind}", _rate("requested", kind), hz, _rel(hz, 0.1), "Hz")
         for kind, hz in (
             ("SYS_STATUS", 2.0),
             ("GPS_RAW_INT", 2.0),
@@ -262,7 +272,7 @@ CHECKS = (
         )
     ),
     *(
-        Check(f"changed: {kind}", lambda r, k=kind: r.streams.changed[k], hz, _rel(hz, 0.1), "Hz")
+        Check(f"changed: {kind}", _rate("changed", kind), hz, _rel(hz, 0.1), "Hz")
         for kind, hz in (
             ("SYS_STATUS", 0.0),
             ("GPS_RAW_INT", 0.0),
