@@ -6,10 +6,11 @@ loopback, in this process) with the same trained checkpoint for the same vehicle
 side by side in one run:
 
 - ``fly``: the checkpoint, greedy, no learning;
-- ``learn``: the same, learning on board with the real ``OnboardLearner``: a PPO update
-  every ``learning.horizon`` decisions (20: one every 4 wall seconds at speedup 5) in its
-  learner process, which also writes a checkpoint after each (issue 11 item 6; the update
-  ran on a thread of this interpreter before);
+- ``learn``: the same, learning on board with the real ``OnboardLearner`` (a subclass that
+  only notes when each update goes out and comes back): a PPO update every
+  ``learning.horizon`` decisions (20: one every 4 wall seconds at speedup 5) in its learner
+  process, which also writes a checkpoint after each (issue 11 item 6; the update ran on a
+  thread of this interpreter before);
 - ``ppo-busy``: no learning, but a thread of this interpreter runs PPO updates back to back
   on a synthetic batch for the whole flight (the worst case the GIL can make).
 
@@ -22,9 +23,10 @@ largest, and how many intervals were over 10 ms off). A flight of 40 vehicle sec
 streams 400 setpoints, so its p99 is the 4th-worst interval and one stall after an update
 may not show in it: the largest does. For ``learn``, the intervals that end while an update
 is out (from the batch leaving to the control loop taking the result in, plus two setpoint
-periods) are also counted apart: "during updates" (for ``ppo-busy``, every interval). The
-arrival test is switched off (arrival_concentration huge) so that every flight lasts the
-whole time.
+periods) are also counted apart: "during updates" (for ``ppo-busy``, every interval), and
+the rest of the same flight ("outside updates") is the baseline under the same host noise.
+The arrival test is switched off (arrival_concentration huge) so that every flight lasts
+the whole time.
 
 ``--sim thread`` (the default) runs the simulator on a thread of this process, sharing the
 GIL with the companion's threads: an upper bound for a companion whose autopilot is another
@@ -224,9 +226,10 @@ def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[
     period_s = 1.0 / (options.setpoint_rate_hz * speedup)
     jitter_ms = np.abs(np.diff(sent) - period_s) * 1e3
     if learner is not None:
-        near = jitter_ms[_during(sent, learner.spans, 2 * period_s)]
+        during = _during(sent, learner.spans, 2 * period_s)
     else:
-        near = jitter_ms if kind == "ppo-busy" else np.zeros(0)
+        during = np.full(jitter_ms.size, kind == "ppo-busy")
+    near, far = jitter_ms[during], jitter_ms[~during]
     lat = np.array(agent._decision_lag_ms)
     return {
         "decisions": int(lat.size),
@@ -243,7 +246,9 @@ def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[
         else None,
         "intervals_during_updates": int(near.size),
         "jitter_during_updates_ms_p50": float(np.percentile(near, 50)) if near.size else None,
+        "jitter_during_updates_ms_p99": float(np.percentile(near, 99)) if near.size else None,
         "jitter_during_updates_ms_max": float(near.max()) if near.size else None,
+        "jitter_outside_updates_ms_p99": float(np.percentile(far, 99)) if far.size else None,
         "end_reason": summary["end_reason"],
     }
 
