@@ -38,8 +38,12 @@ class LocalServer:
         tls: tuple[Path, Path] | None = None,
         log_path: Path | None = None,
         startup_timeout_s: float = 30.0,
+        command: Sequence[str] | None = None,
     ) -> None:
+        """``command`` runs fedserver (default ``python -m fedserver`` of this interpreter):
+        another checkout's, say, to measure it side by side."""
         self.state_dir = state_dir
+        self.command = list(command) if command else [sys.executable, "-m", "fedserver"]
         self.args = ["serve", "--mission", mission, "--state-dir", str(state_dir)]
         self.args += ["--host", "127.0.0.1", "--log-level", "warning"]
         for port in ports:
@@ -66,7 +70,7 @@ class LocalServer:
         log = self.log_path.open("ab")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fedserver", *self.args, "--ready-file", str(ready)],
+            [*self.command, *self.args, "--ready-file", str(ready)],
             stdout=log,
             stderr=subprocess.STDOUT,
             env=env,
@@ -85,6 +89,13 @@ class LocalServer:
     @property
     def url(self) -> str:
         return self.urls[0]
+
+    @property
+    def pid(self) -> int:
+        """The server process's id (``start`` first)."""
+        if self.proc is None:
+            raise RuntimeError("the server was not started")
+        return self.proc.pid
 
     def stop(self, timeout: float = 10.0) -> None:
         """Ask the server to stop (SIGTERM) and wait; SIGKILL if it does not."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import TypeAlias
+from typing import NoReturn, TypeAlias
 
 import numpy as np
 
@@ -59,12 +59,17 @@ class StackedUpdates:
 
     layout: Layout
     rows: np.ndarray
-    """float64 (n, layout.size)."""
+    """float64 (n, layout.size), C-contiguous."""
     weights: np.ndarray
     """float64 (n,): the experience weights."""
 
     def __len__(self) -> int:
-        return int(self.rows.shape[0])
+        return int(self.weights.size)
+
+    def tensor(self, name: str) -> np.ndarray:
+        """float64 (n, elements): every update's tensor ``name`` (a view)."""
+        t = self.layout.names.index(name)
+        return self.rows[:, self.layout.offsets[t] : self.layout.offsets[t + 1]]
 
 
 Updates: TypeAlias = "Sequence[Update] | StackedUpdates"
@@ -133,18 +138,29 @@ def fedavg(updates: Updates) -> NamedArrays:
     The weights are first scaled by a power of two that brings the largest into [0.5, 1)
     (exact, so the shares are the same bits as n_i / Σ n_i wherever that sum is finite):
     weights near the float maximum, which overflowed Σ n_i to inf and every share to 0, now
-    give the right mean.
+    give the right mean. The mean is one float64 matrix-vector product (BLAS) over the
+    stacked rows; a list is stacked first, so both give the same bits.
     """
     st = updates if isinstance(updates, StackedUpdates) else stack(updates)
     _check_weights(st.weights)
     shares = _shares(st.weights)
     flat = np.dot(shares, st.rows)
-    # A NaN or inf in any update with a positive share makes its coordinate of the mean
-    # NaN or inf: one check of the result covers them all. A zero share may be skipped by
-    # BLAS, so those rows are checked on their own (rarely any).
-    if not np.isfinite(flat).all() or not np.isfinite(st.rows[shares == 0.0]).all():
-        _raise_non_finite(updates, st)
-    return _unflatten(flat, st.layout)
+    zero = shares == 0.0
+    out: NamedArrays = {}
+    offsets = st.layout.offsets
+    for t, (name, shape, dtype) in enumerate(
+        zip(st.layout.names, st.layout.shapes, st.layout.dtypes, strict=True)
+    ):
+        mean = flat[offsets[t] : offsets[t + 1]]
+        # A NaN or inf in any update with a positive share makes its coordinate of the
+        # mean NaN or inf: one check of the result covers them all. A zero share may be
+        # skipped by BLAS, so those rows are checked on their own (rarely any).
+        if not np.isfinite(mean).all() or (
+            zero.any() and not np.isfinite(st.tensor(name)[zero]).all()
+        ):
+            _raise_non_finite_tensor(st.tensor(name), name)
+        out[name] = mean.astype(dtype).reshape(shape)
+    return out
 
 
 def median(updates: Updates) -> NamedArrays:
@@ -249,26 +265,15 @@ def _put_row(row: np.ndarray, layout: Layout, arrays: NamedArrays) -> None:
         np.copyto(row[offsets[i] : offsets[i + 1]], arrays[name].reshape(-1))
 
 
-def _unflatten(flat: np.ndarray, layout: Layout) -> NamedArrays:
-    offsets = layout.offsets
-    return {
-        name: flat[offsets[i] : offsets[i + 1]].astype(dtype).reshape(shape)
-        for i, (name, shape, dtype) in enumerate(
-            zip(layout.names, layout.shapes, layout.dtypes, strict=True)
-        )
-    }
-
-
-def _raise_non_finite(updates: Updates, st: StackedUpdates) -> None:
-    """Name the first update and tensor with a NaN or inf (the slow path of a refusal)."""
-    offsets = st.layout.offsets
-    for i in range(len(st)):
-        for t, name in enumerate(st.layout.names):
-            try:
-                check_finite(name, st.rows[i, offsets[t] : offsets[t + 1]])
-            except IncompatibleUpdate as err:
-                raise IncompatibleUpdate(f"update {i} does not match update 0: {err}") from None
-    raise ValueError("the weighted mean overflows the float64 range")
+def _raise_non_finite_tensor(rows: np.ndarray, name: str) -> NoReturn:
+    """Name the first update with a NaN or inf in tensor ``name`` (a refusal's slow path);
+    ``rows`` are that tensor's values, one row per update."""
+    for i, row in enumerate(rows):
+        try:
+            check_finite(name, row)
+        except IncompatibleUpdate as err:
+            raise IncompatibleUpdate(f"update {i} does not match update 0: {err}") from None
+    raise ValueError(f"tensor {name!r}: the weighted mean overflows the float64 range")
 
 
 def _blocks(updates: Updates) -> Iterator[tuple[str, np.ndarray, slice]]:
@@ -277,13 +282,12 @@ def _blocks(updates: Updates) -> Iterator[tuple[str, np.ndarray, slice]]:
     if isinstance(updates, StackedUpdates):
         _check_weights(updates.weights)
         layout, n = updates.layout, len(updates)
-        offsets = layout.offsets
         step = max(256, _BLOCK_VALUES // max(n, 1))
-        for t, (name, dtype) in enumerate(zip(layout.names, layout.dtypes, strict=True)):
-            for lo in range(offsets[t], offsets[t + 1], step):
-                hi = min(lo + step, offsets[t + 1])
-                block = updates.rows[:, lo:hi].T.astype(dtype, order="C")
-                yield name, block, slice(lo - offsets[t], hi - offsets[t])
+        for name, size, dtype in zip(layout.names, layout.sizes, layout.dtypes, strict=True):
+            rows = updates.tensor(name)
+            for lo in range(0, size, step):
+                hi = min(lo + step, size)
+                yield name, rows[:, lo:hi].T.astype(dtype, order="C"), slice(lo, hi)
         return
     reference = _validate(updates)
     n = len(updates)
@@ -319,13 +323,9 @@ def _coordinate_wise(updates: Updates, reduce: Callable[[np.ndarray], np.ndarray
     }
 
 
-def _raise_non_finite_in(updates: Updates, name: str) -> None:
+def _raise_non_finite_in(updates: Updates, name: str) -> NoReturn:
     if isinstance(updates, StackedUpdates):
-        _raise_non_finite(updates, updates)
-        return
-    for i, (arrays, _) in enumerate(updates):
-        try:
-            check_finite(name, arrays[name])
-        except IncompatibleUpdate as err:
-            raise IncompatibleUpdate(f"update {i} does not match update 0: {err}") from None
-    raise AssertionError(f"tensor {name!r}: a sorted block ended in NaN or inf, yet none was found")
+        rows = updates.tensor(name)
+    else:
+        rows = np.stack([arrays[name].reshape(-1) for arrays, _ in updates])
+    _raise_non_finite_tensor(rows, name)

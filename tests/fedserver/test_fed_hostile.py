@@ -234,6 +234,24 @@ def test_one_client_cannot_hold_more_than_its_uploads_in_progress(serve: ServerF
     assert other.status_code == 202
 
 
+def test_a_body_held_open_does_not_hold_up_another_clients_upload(serve: ServerFactory) -> None:
+    server = serve(clients=2, overrides=["federation.server.body_timeout_s=2.0"])
+    body = encode(nudged(small_model(), 0.01))
+    held = [
+        partial_upload(server.url, upload_headers(body, key=f"held{i}"), len(body), body[:10])
+        for i in range(2)
+    ]
+    time.sleep(0.2)
+
+    t0 = time.monotonic()
+    other = post(server.url, body, client="uav2", key="other")
+    elapsed = time.monotonic() - t0
+    for sock in held:
+        sock.close()
+
+    assert other.status_code == 202 and elapsed < 1.0
+
+
 def test_uploads_beyond_the_slots_wait_for_one_and_then_succeed(serve: ServerFactory) -> None:
     server = serve(
         clients=2,
