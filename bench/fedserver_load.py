@@ -35,6 +35,7 @@ Without ``--model`` a model is trained first (FRL, paper mission, 200 episodes);
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import shlex
 import socket
@@ -132,14 +133,31 @@ def accuracy(model_path: Path, episodes: int) -> dict[str, Any]:
     }
 
 
-def aggregation(model: dict[str, np.ndarray], repeat: int = 5) -> dict[str, Any]:
-    """Per client count: ms per strategy (stacked rows and list), the floors, the ratios."""
+def aggregation(
+    model: dict[str, np.ndarray], repeat: int = 5, baseline: Path | None = None
+) -> dict[str, Any]:
+    """Per client count: ms per strategy (stacked rows and list), the floors, the ratios;
+    with ``baseline`` (another checkout's fedserver/strategy.py) its strategies too."""
     rng = np.random.default_rng(0)
-    return {str(n): _aggregation_at(model, n, repeat, rng) for n in (10, 100)}
+    before = _load_strategy(baseline) if baseline is not None else None
+    return {str(n): _aggregation_at(model, n, repeat, rng, before) for n in (10, 100)}
+
+
+def _load_strategy(path: Path) -> Any:
+    spec = importlib.util.spec_from_file_location("baseline_strategy", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def _aggregation_at(
-    model: dict[str, np.ndarray], n: int, repeat: int, rng: np.random.Generator
+    model: dict[str, np.ndarray],
+    n: int,
+    repeat: int,
+    rng: np.random.Generator,
+    before: Any,
 ) -> dict[str, Any]:
     updates = [
         (
@@ -148,6 +166,7 @@ def _aggregation_at(
         )
         for i in range(n)
     ]
+    # The server's round: rows filled upload by upload (fedserver.rounds), here in one go.
     stacked = stack(updates)
     flat32 = np.stack([np.concatenate([a[k].ravel() for k in model]) for a, _ in updates])
     shares = stacked.weights / stacked.weights.sum()
@@ -161,19 +180,23 @@ def _aggregation_at(
         clock("floor_matvec_f32", lambda: shares32 @ flat32, 5)
         clock("floor_sort_f32", lambda: np.sort(flat32, axis=0))
         for name in STRATEGIES:
-            clock(f"{name}_stacked", lambda name=name: aggregate(name, stacked))
+            clock(f"{name}_stacked", lambda name=name: aggregate(name, stacked), 3)
             clock(f"{name}_list", lambda name=name: aggregate(name, updates))
+            if before is not None:
+                clock(f"{name}_baseline", lambda name=name: before.aggregate(name, updates))
 
     def ratio(label: str, floor: str) -> float:
         return float(np.median(np.array(runs[label]) / np.array(runs[floor])))
 
-    ratios = {
-        "fedavg_stacked_over_matvec": ratio("fedavg_stacked", "floor_matvec_f32"),
-        "fedavg_list_over_matvec": ratio("fedavg_list", "floor_matvec_f32"),
-    }
+    def best(label: str, floor: str) -> float:
+        return float(min(runs[label]) / min(runs[floor]))
+
+    pairs = {"fedavg_stacked_over_matvec": ("fedavg_stacked", "floor_matvec_f32"),
+             "fedavg_list_over_matvec": ("fedavg_list", "floor_matvec_f32")}  # fmt: skip
     for name in ("median", "trimmed_mean"):
-        ratios[f"{name}_stacked_over_sort"] = ratio(f"{name}_stacked", "floor_sort_f32")
-        ratios[f"{name}_list_over_sort"] = ratio(f"{name}_list", "floor_sort_f32")
+        pairs[f"{name}_stacked_over_sort"] = (f"{name}_stacked", "floor_sort_f32")
+        pairs[f"{name}_list_over_sort"] = (f"{name}_list", "floor_sort_f32")
+    ratios = {k: ratio(*v) for k, v in pairs.items()}
     # FedAvg sums with BLAS, not one client after another: how many float32 weights differ
     # from the sequential float64 sum the code before the issue computed.
     sequential = np.zeros(flat32.shape[1])
@@ -184,6 +207,7 @@ def _aggregation_at(
     return {
         "ms": {k: float(np.median(v)) for k, v in runs.items()},
         "ratios": ratios,
+        "ratios_of_fastest": {k: best(*v) for k, v in pairs.items()},
         "fedavg_weights_differing_from_sequential_sum": differ,
         "repeat": repeat,
     }
@@ -412,6 +436,11 @@ def main() -> int:
         help="--hostile: registered clients the uploads come from, one run each (default 1,5,80)",
     )
     p.add_argument(
+        "--baseline-strategy",
+        type=Path,
+        help="--aggregation: also time this fedserver/strategy.py (another checkout's)",
+    )
+    p.add_argument(
         "--sets",
         type=lambda v: v.split(","),
         default=["issue", "mixed"],
@@ -489,7 +518,7 @@ def _parts(args: argparse.Namespace) -> int:
         "weights": int(sum(v.size for v in weights.values())),
     }
     if args.aggregation:
-        report["aggregation"] = aggregation(weights, args.repeat)
+        report["aggregation"] = aggregation(weights, args.repeat, args.baseline_strategy)
     if args.hostile:
         command = shlex.split(args.server_command) if args.server_command else None
         report["hostile"] = [

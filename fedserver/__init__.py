@@ -5,7 +5,8 @@ Modules (the first five are imported by ``import fedserver``; the rest on demand
 offline trainer does not load the HTTP stack):
 
 - ``weights``: ``NamedArrays`` and ``check_compatible``.
-- ``strategy``: ``fedavg`` (weighted mean), ``median``, ``trimmed_mean``, ``aggregate``.
+- ``strategy``: ``fedavg`` (weighted mean), ``median``, ``trimmed_mean``, ``aggregate``,
+  over a list of updates or their ``stack`` (``StackedUpdates``, ``UpdateStack``).
 - ``codec``: safetensors bytes and files (never pickle), ``checksum``.
 - ``inbox``: ``UploadInbox``, one round's uploads with duplicates removed.
 - ``channel``: ``SimulatedChannel``, one round over a lossy link (Sections 5.4-5.6).

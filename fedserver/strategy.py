@@ -18,7 +18,9 @@ pass computes anyway (FedAvg's result, each sorted block's ends), not in a pass 
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import NoReturn, TypeAlias
@@ -51,15 +53,22 @@ __all__ = [
 # block, its sorted copy and its transposed middle stay in the core's cache.
 _BLOCK_VALUES = 1 << 19
 
+TILE = 16384
+"""Coordinates per tile of ``StackedUpdates``: FedAvg is one BLAS call per tile, on the same
+(n, TILE) shape whether the updates came stacked or as a list, hence the same bits; a list
+needs only one tile's buffer at a time."""
+
 
 @dataclass(frozen=True, eq=False)
 class StackedUpdates:
-    """n updates as one matrix: row i is update i's tensors flattened and laid end to end in
-    ``layout`` order, in float64 (exact for float32 and float16 weights)."""
+    """n updates as float64 tiles: the updates' tensors flattened and laid end to end in
+    ``layout`` order make a vector of ``layout.size`` coordinates per update; tile t holds
+    coordinates [t * TILE, (t + 1) * TILE) of every update, zero past the end (float64
+    holds float32 and float16 weights exactly)."""
 
     layout: Layout
-    rows: np.ndarray
-    """float64 (n, layout.size), C-contiguous."""
+    tiles: np.ndarray
+    """float64 (n_tiles, n, TILE), C-contiguous."""
     weights: np.ndarray
     """float64 (n,): the experience weights."""
 
@@ -67,9 +76,12 @@ class StackedUpdates:
         return int(self.weights.size)
 
     def tensor(self, name: str) -> np.ndarray:
-        """float64 (n, elements): every update's tensor ``name`` (a view)."""
+        """float64 (n, elements): every update's tensor ``name`` (a copy)."""
         t = self.layout.names.index(name)
-        return self.rows[:, self.layout.offsets[t] : self.layout.offsets[t + 1]]
+        lo, hi = self.layout.offsets[t], self.layout.offsets[t + 1]
+        return np.concatenate(
+            [self.tiles[k, :, a:b] for k, a, b, _, _ in _tile_spans(lo, hi)], axis=1
+        )
 
 
 Updates: TypeAlias = "Sequence[Update] | StackedUpdates"
@@ -87,18 +99,22 @@ class UpdateStack:
     def __init__(self, layout: Layout, capacity: int) -> None:
         self.layout = layout
         self.capacity = capacity
-        self._rows = np.zeros((capacity, layout.size), dtype=np.float64)
+        self._tiles = np.zeros((_n_tiles(layout), capacity, TILE), dtype=np.float64)
         self._weights = np.zeros(capacity, dtype=np.float64)
         self._filled = np.zeros(capacity, dtype=bool)
 
     def clear(self) -> None:
-        """Empty every slot (the rows' memory is kept for the next round)."""
+        """Empty every slot (the tiles' memory is kept for the next round)."""
         self._filled[:] = False
         self._weights[:] = 0.0
 
     def put(self, slot: int, arrays: NamedArrays, weight: float) -> None:
         """Copy one update into ``slot`` (its names, shapes and dtypes already checked)."""
-        _put_row(self._rows[slot], self.layout, arrays)
+        offsets = self.layout.offsets
+        for t, name in enumerate(self.layout.names):
+            flat = arrays[name].reshape(-1)
+            for k, a, b, f0, f1 in _tile_spans(offsets[t], offsets[t + 1]):
+                np.copyto(self._tiles[k, slot, a:b], flat[f0:f1])
         self._weights[slot] = weight
         self._filled[slot] = True
 
@@ -108,23 +124,23 @@ class UpdateStack:
     def stacked(self) -> StackedUpdates:
         """The filled slots, in slot order (a view when every slot is filled)."""
         if self._filled.all():
-            return StackedUpdates(self.layout, self._rows, self._weights.copy())
+            return StackedUpdates(self.layout, self._tiles, self._weights.copy())
         if not self._filled.any():
             raise ValueError("cannot aggregate an empty list of updates")
         keep = np.flatnonzero(self._filled)
-        return StackedUpdates(self.layout, self._rows[keep], self._weights[keep])
+        tiles = np.ascontiguousarray(self._tiles[:, keep, :])
+        return StackedUpdates(self.layout, tiles, self._weights[keep])
 
 
 def stack(updates: Sequence[Update]) -> StackedUpdates:
-    """The updates as one float64 matrix (checked as the module docstring says, finiteness
+    """The updates as float64 tiles (checked as the module docstring says, finiteness
     aside: the strategies check that on their results)."""
     reference = _validate(updates)
     layout = Layout.of(reference)
-    rows = np.empty((len(updates), layout.size), dtype=np.float64)
-    for row, (arrays, _) in zip(rows, updates, strict=True):
-        _put_row(row, layout, arrays)
-    weights = np.array([w for _, w in updates], dtype=np.float64)
-    return StackedUpdates(layout, rows, weights)
+    rows = UpdateStack(layout, len(updates))
+    for slot, (arrays, weight) in enumerate(updates):
+        rows.put(slot, arrays, weight)
+    return rows.stacked()
 
 
 def fedavg(updates: Updates) -> NamedArrays:
@@ -138,29 +154,45 @@ def fedavg(updates: Updates) -> NamedArrays:
     The weights are first scaled by a power of two that brings the largest into [0.5, 1)
     (exact, so the shares are the same bits as n_i / Σ n_i wherever that sum is finite):
     weights near the float maximum, which overflowed Σ n_i to inf and every share to 0, now
-    give the right mean. The mean is one float64 matrix-vector product (BLAS) over the
-    stacked rows; a list is stacked first, so both give the same bits.
+    give the right mean. The mean is one float64 matrix-vector product (BLAS) per tile of
+    the stacked updates; a list is laid into one tile buffer at a time, so both give the
+    same bits.
     """
-    st = updates if isinstance(updates, StackedUpdates) else stack(updates)
-    _check_weights(st.weights)
-    shares = _shares(st.weights)
-    flat = np.dot(shares, st.rows)
-    zero = shares == 0.0
-    out: NamedArrays = {}
-    offsets = st.layout.offsets
-    for t, (name, shape, dtype) in enumerate(
-        zip(st.layout.names, st.layout.shapes, st.layout.dtypes, strict=True)
+    if isinstance(updates, StackedUpdates):
+        _check_weights(updates.weights)
+        layout, weights = updates.layout, updates.weights
+
+        def tile(k: int) -> np.ndarray:
+            return updates.tiles[k]
+    else:
+        layout = Layout.of(_validate(updates))
+        weights = np.array([w for _, w in updates], dtype=np.float64)
+        buffer = np.zeros((len(updates), TILE), dtype=np.float64)
+        flats = [[arrays[name].reshape(-1) for name in layout.names] for arrays, _ in updates]
+
+        def tile(k: int) -> np.ndarray:
+            lo, hi = k * TILE, min((k + 1) * TILE, layout.size)
+            if hi - lo < TILE:
+                buffer[:, hi - lo :] = 0.0
+            for t, (t0, t1) in enumerate(zip(layout.offsets[:-1], layout.offsets[1:], strict=True)):
+                if t1 <= lo or t0 >= hi:
+                    continue
+                a, b = max(t0, lo), min(t1, hi)
+                for row, tensors in zip(buffer, flats, strict=True):
+                    np.copyto(row[a - lo : b - lo], tensors[t][a - t0 : b - t0])
+            return buffer
+
+    shares = _shares(weights)
+    flat = np.concatenate([np.dot(shares, tile(k)) for k in range(_n_tiles(layout))])
+    # A NaN or inf in any update with a positive share makes its coordinate of the mean
+    # NaN or inf: one check of the result covers them all. A zero share may be skipped by
+    # BLAS, so those updates are checked on their own (rarely any).
+    zero = np.flatnonzero(shares == 0.0).tolist()
+    if not np.isfinite(flat[: layout.size]).all() or any(
+        not all(np.isfinite(a).all() for a in _arrays_of(updates, i).values()) for i in zero
     ):
-        mean = flat[offsets[t] : offsets[t + 1]]
-        # A NaN or inf in any update with a positive share makes its coordinate of the
-        # mean NaN or inf: one check of the result covers them all. A zero share may be
-        # skipped by BLAS, so those rows are checked on their own (rarely any).
-        if not np.isfinite(mean).all() or (
-            zero.any() and not np.isfinite(st.tensor(name)[zero]).all()
-        ):
-            _raise_non_finite_tensor(st.tensor(name), name)
-        out[name] = mean.astype(dtype).reshape(shape)
-    return out
+        _raise_non_finite(updates)
+    return _split(flat, layout)
 
 
 def median(updates: Updates) -> NamedArrays:
@@ -193,10 +225,14 @@ def trimmed_mean(updates: Updates, trim_ratio: float) -> NamedArrays:
     cut = min(math.floor(trim_ratio * n + 1e-9), (n - 1) // 2)
 
     def mean_of_middle(ordered: np.ndarray) -> np.ndarray:
-        # (kept, coords), C-ordered: numpy then sums each coordinate's values one after
-        # another in ascending order, as the mean over axis 0 of a sorted stack does.
-        middle = np.ascontiguousarray(ordered[:, cut : n - cut].T)
-        total = np.add.reduce(middle, axis=0, dtype=np.float64)
+        # Each coordinate's kept values summed one after another in ascending order: numpy
+        # does so over axis 0 of a C-ordered (kept, coords) array of two or more coords;
+        # of one coord it would sum pairwise, so that one is summed here.
+        middle = np.ascontiguousarray(ordered[:, cut : n - cut].T, dtype=np.float64)
+        if middle.shape[1] == 1:
+            total = np.array([functools.reduce(operator.add, middle[:, 0].tolist())])
+        else:
+            total = np.add.reduce(middle, axis=0)
         return np.true_divide(total, n - 2 * cut)
 
     return _coordinate_wise(updates, mean_of_middle)
@@ -259,73 +295,91 @@ def _shares(weights: np.ndarray) -> np.ndarray:
     return scaled / total
 
 
-def _put_row(row: np.ndarray, layout: Layout, arrays: NamedArrays) -> None:
+def _n_tiles(layout: Layout) -> int:
+    return max(1, -(-layout.size // TILE))
+
+
+def _tile_spans(lo: int, hi: int) -> Iterator[tuple[int, int, int, int, int]]:
+    """(tile, first column, end column, first, end in [lo, hi)) of each tile the flat
+    coordinates [lo, hi) fall in."""
+    pos = lo
+    while pos < hi:
+        k = pos // TILE
+        end = min(hi, (k + 1) * TILE)
+        yield k, pos - k * TILE, end - k * TILE, pos - lo, end - lo
+        pos = end
+
+
+def _split(flat: np.ndarray, layout: Layout) -> NamedArrays:
     offsets = layout.offsets
-    for i, name in enumerate(layout.names):
-        np.copyto(row[offsets[i] : offsets[i + 1]], arrays[name].reshape(-1))
+    return {
+        name: flat[offsets[t] : offsets[t + 1]].astype(dtype).reshape(shape)
+        for t, (name, shape, dtype) in enumerate(
+            zip(layout.names, layout.shapes, layout.dtypes, strict=True)
+        )
+    }
 
 
-def _raise_non_finite_tensor(rows: np.ndarray, name: str) -> NoReturn:
-    """Name the first update with a NaN or inf in tensor ``name`` (a refusal's slow path);
-    ``rows`` are that tensor's values, one row per update."""
-    for i, row in enumerate(rows):
-        try:
-            check_finite(name, row)
-        except IncompatibleUpdate as err:
-            raise IncompatibleUpdate(f"update {i} does not match update 0: {err}") from None
-    raise ValueError(f"tensor {name!r}: the weighted mean overflows the float64 range")
-
-
-def _blocks(updates: Updates) -> Iterator[tuple[str, np.ndarray, slice]]:
-    """(tensor name, block, where in the flat tensor): blocks of (coords, n) values in the
-    tensor's dtype, each coordinate's n values contiguous, n the number of updates."""
+def _arrays_of(updates: Updates, i: int) -> NamedArrays:
     if isinstance(updates, StackedUpdates):
-        _check_weights(updates.weights)
-        layout, n = updates.layout, len(updates)
-        step = max(256, _BLOCK_VALUES // max(n, 1))
-        for name, size, dtype in zip(layout.names, layout.sizes, layout.dtypes, strict=True):
-            rows = updates.tensor(name)
-            for lo in range(0, size, step):
-                hi = min(lo + step, size)
-                yield name, rows[:, lo:hi].T.astype(dtype, order="C"), slice(lo, hi)
-        return
-    reference = _validate(updates)
-    n = len(updates)
-    step = max(256, _BLOCK_VALUES // n)
-    for name, ref in reference.items():
-        flats = [arrays[name].reshape(-1) for arrays, _ in updates]
-        for lo in range(0, ref.size, step):
-            hi = min(lo + step, ref.size)
-            yield name, np.stack([f[lo:hi] for f in flats], axis=1), slice(lo, hi)
+        return {name: updates.tensor(name)[i] for name in updates.layout.names}
+    return updates[i][0]
+
+
+def _raise_non_finite(updates: Updates) -> NoReturn:
+    """Name the first update and tensor with a NaN or inf (a refusal's slow path)."""
+    for i in range(len(updates)):
+        for name, values in _arrays_of(updates, i).items():
+            try:
+                check_finite(name, values)
+            except IncompatibleUpdate as err:
+                raise IncompatibleUpdate(f"update {i} does not match update 0: {err}") from None
+    raise ValueError("the weighted mean overflows the float64 range")
 
 
 def _coordinate_wise(updates: Updates, reduce: Callable[[np.ndarray], np.ndarray]) -> NamedArrays:
-    """Sort every coordinate's values and ``reduce`` each sorted block to one value each."""
+    """Sort every coordinate's values and ``reduce`` each sorted block to one value each.
+
+    A block is (coords, n), one coordinate's n values contiguous, sorted in the updates'
+    dtype (float64 only if a tensor is float64: the order and the kept values are the same).
+    """
     if len(updates) == 0:
         raise ValueError("cannot aggregate an empty list of updates")
     if isinstance(updates, StackedUpdates):
-        layout = updates.layout
-    else:
-        layout = Layout.of(_validate(updates))
-    out = {
-        name: np.empty(math.prod(shape), dtype=dtype)
-        for name, shape, dtype in zip(layout.names, layout.shapes, layout.dtypes, strict=True)
-    }
-    for name, block, where in _blocks(updates):
-        block.sort(axis=1)
-        # NaN sorts last and -inf first, so the two ends show any non-finite value.
-        if not (np.isfinite(block[:, 0]).all() and np.isfinite(block[:, -1]).all()):
-            _raise_non_finite_in(updates, name)
-        out[name][where] = reduce(block)
-    return {
-        name: out[name].reshape(shape)
-        for name, shape in zip(layout.names, layout.shapes, strict=True)
-    }
+        _check_weights(updates.weights)
+        layout, n = updates.layout, len(updates)
+        wide = any(d.itemsize > 4 for d in layout.dtypes)
+        sort_dtype = np.dtype(np.float64 if wide else np.float32)
+        flat = np.empty(_n_tiles(layout) * TILE, dtype=np.float64)
+        step = max(256, _BLOCK_VALUES // n)
+        for k in range(_n_tiles(layout)):
+            width = min(TILE, layout.size - k * TILE)
+            for lo in range(0, width, step):
+                hi = min(lo + step, width)
+                block = updates.tiles[k, :, lo:hi].T.astype(sort_dtype, order="C")
+                block.sort(axis=1)
+                if not _ends_finite(block):
+                    _raise_non_finite(updates)
+                flat[k * TILE + lo : k * TILE + hi] = reduce(block)
+        return _split(flat, layout)
+    layout = Layout.of(_validate(updates))
+    n = len(updates)
+    step = max(256, _BLOCK_VALUES // n)
+    out: NamedArrays = {}
+    for name, shape, dtype in zip(layout.names, layout.shapes, layout.dtypes, strict=True):
+        flats = [arrays[name].reshape(-1) for arrays, _ in updates]
+        result = np.empty(math.prod(shape), dtype=dtype)
+        for lo in range(0, result.size, step):
+            hi = min(lo + step, result.size)
+            block = np.stack([f[lo:hi] for f in flats], axis=1)
+            block.sort(axis=1)
+            if not _ends_finite(block):
+                _raise_non_finite(updates)
+            result[lo:hi] = reduce(block)
+        out[name] = result.reshape(shape)
+    return out
 
 
-def _raise_non_finite_in(updates: Updates, name: str) -> NoReturn:
-    if isinstance(updates, StackedUpdates):
-        rows = updates.tensor(name)
-    else:
-        rows = np.stack([arrays[name].reshape(-1) for arrays, _ in updates])
-    _raise_non_finite_tensor(rows, name)
+def _ends_finite(block: np.ndarray) -> bool:
+    """NaN sorts last and -inf first: a sorted block's two ends show any non-finite value."""
+    return bool(np.isfinite(block[:, 0]).all() and np.isfinite(block[:, -1]).all())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -265,8 +267,10 @@ def test_median_and_trimmed_mean_are_the_textbook_definitions_bit_for_bit(
         med = median(updates)[name]
         trim = trimmed_mean(updates, 0.2)[name]
 
+        # The kept values summed one after another, smallest first.
+        kept_sum = functools.reduce(np.add, ordered[cut : n - cut])
         np.testing.assert_array_equal(med, np.median(values, axis=0).astype(dtype))
-        np.testing.assert_array_equal(trim, ordered[cut : n - cut].mean(axis=0).astype(dtype))
+        np.testing.assert_array_equal(trim, (kept_sum / (n - 2 * cut)).astype(dtype))
         assert med.shape == updates[0][0][name].shape and med.dtype == dtype
 
 
