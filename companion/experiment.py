@@ -63,7 +63,13 @@ EXPERIMENTS = (
     "comm",
     "baselines",
 )
-NAMES = (*EXPERIMENTS, "all")
+EXTRAS = ("byzantine",)
+"""Experiments beyond the paper's Section 5 (not part of ``all``)."""
+NAMES = (*EXPERIMENTS, *EXTRAS, "all")
+
+BYZANTINE_STRATEGIES = ("fedavg", "median", "trimmed_mean", "krum", "multi_krum")
+BYZANTINE_ATTACKS = ("sign_flip", "scaled", "random", "stale")
+BYZANTINE_UAVS = 5
 
 DEFAULT_EPISODES = {
     "fig5": 400,
@@ -76,10 +82,11 @@ DEFAULT_EPISODES = {
     "fig11": 400,
     "comm": 400,
     "baselines": 400,
+    "byzantine": 200,
 }
 """Episodes per run when ``--episodes`` is not given (the paper trains for 3000)."""
 
-DEFAULT_SEEDS = {name: (1 if name == "fig6" else 3) for name in EXPERIMENTS}
+DEFAULT_SEEDS = {name: (1 if name == "fig6" else 3) for name in (*EXPERIMENTS, *EXTRAS)}
 
 SAFETY_ON = {"safety.separation_rule": True, "safety.obstacle_rule": True}
 
@@ -103,6 +110,7 @@ TITLES = {
     "fig11": "Fig. 11: duplicate sending over 2 paths, 3 UAVs",
     "comm": "Bytes each UAV sends: FRL vs centralized RL (3 UAVs)",
     "baselines": "Unseen maps: trained FRL model vs gradient following vs random",
+    "byzantine": "FRL with 5 UAVs, 0 to 2 of them adversarial, per aggregation strategy",
 }
 
 
@@ -158,7 +166,27 @@ def settings(name: str) -> list[Setting]:
             Setting("isotropic", evaluate=True),
             Setting("wind", mission=WIND_MISSION, evaluate=True),
         ]
+    if name == "byzantine":
+        return [
+            _byzantine(strategy, attack, attackers)
+            for strategy in BYZANTINE_STRATEGIES
+            for attackers, attack in [(0, "none")]
+            + [(k, a) for k in (1, 2) for a in BYZANTINE_ATTACKS]
+        ]
     raise ValueError(f"unknown experiment {name!r}: expected one of {', '.join(NAMES)}")
+
+
+def _byzantine(strategy: str, attack: str, attackers: int) -> Setting:
+    """FRL with 5 UAVs, ``attackers`` of them sending ``attack`` updates (none: honest)."""
+    overrides: list[tuple[str, Any]] = [("federation.strategy", strategy)]
+    label = f"{strategy}-none"
+    if attackers:
+        overrides += [
+            ("federation.byzantine.attackers", attackers),
+            ("federation.byzantine.attack", attack),
+        ]
+        label = f"{strategy}-{attack}-a{attackers}"
+    return Setting(label, tuple(overrides), n_agents=BYZANTINE_UAVS)
 
 
 def _noise(variance: float, n: int) -> Setting:

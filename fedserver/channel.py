@@ -8,6 +8,10 @@ global model to every UAV, each download lost with probability ``download_loss``
 that receives nothing keeps its own model.
 
 When rounds happen (``round_period``) is the trainer's business; the channel runs one.
+
+With ``federation.byzantine.attackers`` = k, the last k UAVs are adversaries: when
+selected, each sends an adversarial model in place of its own (``adversarial``), built to
+pass the server's norm bound, so that only the aggregation strategy stands in its way.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -24,7 +29,13 @@ from fedserver.strategy import aggregate
 from fedserver.weights import NamedArrays
 from missions.schema import Federation
 
-__all__ = ["RoundResult", "SimulatedChannel", "participants"]
+__all__ = ["RoundResult", "SimulatedChannel", "adversarial", "participants"]
+
+Attack = Literal["sign_flip", "scaled", "random", "stale"]
+
+_INSIDE = 0.999
+"""Adversarial models keep this share of the norm bound, so float32 rounding cannot push
+them past it."""
 
 
 def participants(participation_ratio: float, n_clients: int) -> int:
@@ -86,6 +97,13 @@ class SimulatedChannel:
         self._n_selected = participants(cfg.participation_ratio, n_clients)
         self.cfg = cfg
         self.n_clients = n_clients
+        if cfg.byzantine.attackers > n_clients:
+            raise ValueError(
+                f"federation.byzantine.attackers: {cfg.byzantine.attackers} of {n_clients} UAVs"
+            )
+        self.attackers = tuple(range(n_clients - cfg.byzantine.attackers, n_clients))
+        """The adversarial UAVs (the last ones)."""
+        self._first_global: NamedArrays | None = None
 
     @property
     def n_selected(self) -> int:
@@ -122,6 +140,8 @@ class SimulatedChannel:
         # the same encoded size: encode once per round.
         model_bytes = len(encode(global_model))
 
+        if self._first_global is None:
+            self._first_global = {k: np.array(v, copy=True) for k, v in global_model.items()}
         selected = self.select(rng)
         arrived = rng.random((selected.size, cfg.send_paths)) >= cfg.upload_loss
         bytes_up = np.zeros(n, dtype=np.int64)
@@ -129,14 +149,29 @@ class SimulatedChannel:
 
         inbox = UploadInbox(round_id, reference=global_model)
         for client, copies in zip(selected.tolist(), arrived, strict=True):
+            sent = local_models[client]
+            if client in self.attackers:
+                sent = adversarial(
+                    cfg.byzantine.attack,
+                    own=sent,
+                    base=global_model,
+                    first=self._first_global,
+                    bound_ratio=cfg.server.max_update_ratio,
+                    rng=rng,
+                )
             for _ in range(int(copies.sum())):
-                inbox.offer(client, round_id, local_models[client], weights[client])
+                inbox.offer(client, round_id, sent, weights[client])
 
         new_global: NamedArrays | None = None
         received = np.zeros(n, dtype=bool)
         bytes_down = np.zeros(n, dtype=np.int64)
         if len(inbox) > 0:
-            new_global = aggregate(cfg.strategy, inbox.updates(), trim_ratio=cfg.trim_ratio)
+            new_global = aggregate(
+                cfg.strategy,
+                inbox.updates(),
+                trim_ratio=cfg.trim_ratio,
+                byzantine=cfg.krum_byzantine,
+            )
             received = rng.random(n) >= cfg.download_loss
             bytes_down[:] = model_bytes
 
@@ -152,3 +187,44 @@ class SimulatedChannel:
             bytes_up=bytes_up,
             bytes_down=bytes_down,
         )
+
+
+def adversarial(
+    attack: Attack,
+    *,
+    own: NamedArrays,
+    base: NamedArrays,
+    first: NamedArrays,
+    bound_ratio: float,
+    rng: np.random.Generator,
+) -> NamedArrays:
+    """The model an adversarial UAV sends instead of its own trained model ``own``.
+
+    With d = own - base and B = bound_ratio * ||base|| (the server's norm bound):
+    ``sign_flip`` sends base - d; ``scaled`` base - d * (B / ||d||), the flipped update as
+    long as the bound allows; ``random`` base plus a random direction of length B;
+    ``stale`` the first global model (``first``) again. Whatever the attack, the result is
+    kept within 0.999 * B of the base (shrunk towards it if needed), so it passes the check.
+    """
+    delta = {k: own[k].astype(np.float64) - base[k] for k in base}
+    bound = _INSIDE * bound_ratio * _norm(base)
+    if attack == "sign_flip":
+        step = {k: -d for k, d in delta.items()}
+    elif attack == "scaled":
+        size = _norm(delta)
+        step = {k: -d * (bound / size) if size > 0 else d for k, d in delta.items()}
+    elif attack == "random":
+        noise = {k: rng.standard_normal(v.shape) for k, v in base.items()}
+        size = _norm(noise)
+        step = {k: r * (bound / size) for k, r in noise.items()}
+    elif attack == "stale":
+        step = {k: first[k].astype(np.float64) - base[k] for k in base}
+    else:
+        raise ValueError(f"unknown attack {attack!r}")
+    size = _norm(step)
+    shrink = min(1.0, bound / size) if size > 0 else 1.0
+    return {k: (base[k] + step[k] * shrink).astype(base[k].dtype) for k in base}
+
+
+def _norm(arrays: NamedArrays) -> float:
+    return math.sqrt(sum(float(np.square(a, dtype=np.float64).sum()) for a in arrays.values()))

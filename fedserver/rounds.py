@@ -458,7 +458,12 @@ class Coordinator:
         used = [u.seq for u in self._round_uploads]
         nxt = rnd.round_id + 1
         if n >= self.settings.quorum:
-            new = aggregate(self.cfg.strategy, uploads.stacked(), trim_ratio=self.cfg.trim_ratio)
+            new = aggregate(
+                self.cfg.strategy,
+                uploads.stacked(),
+                trim_ratio=self.cfg.trim_ratio,
+                byzantine=self.cfg.krum_byzantine,
+            )
             version = self.version + 1
             digest = self._write_model(version, new)
             how = "all selected" if complete else "deadline with quorum"
@@ -503,7 +508,12 @@ class Coordinator:
                     for name in current
                 }
                 deltas.append((delta, rec.experience * discount))
-            step = aggregate(self.cfg.strategy, deltas, trim_ratio=self.cfg.trim_ratio)
+            step = aggregate(
+                self.cfg.strategy,
+                deltas,
+                trim_ratio=self.cfg.trim_ratio,
+                byzantine=self.cfg.krum_byzantine,
+            )
             new = {
                 name: (current[name] + step[name]).astype(current[name].dtype) for name in current
             }

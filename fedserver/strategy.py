@@ -33,7 +33,7 @@ from fedserver.weights import Layout, NamedArrays, check_compatible, check_finit
 Update: TypeAlias = tuple[NamedArrays, float]
 """One client's model weights and its experience weight."""
 
-STRATEGIES = ("fedavg", "median", "trimmed_mean")
+STRATEGIES = ("fedavg", "median", "trimmed_mean", "krum", "multi_krum")
 """Names ``aggregate`` knows (the mission schema's ``federation.strategy``)."""
 
 __all__ = [
@@ -44,7 +44,9 @@ __all__ = [
     "Updates",
     "aggregate",
     "fedavg",
+    "krum",
     "median",
+    "multi_krum",
     "stack",
     "trimmed_mean",
 ]
@@ -158,30 +160,7 @@ def fedavg(updates: Updates) -> NamedArrays:
     the stacked updates; a list is laid into one tile buffer at a time, so both give the
     same bits.
     """
-    if isinstance(updates, StackedUpdates):
-        _check_weights(updates.weights)
-        layout, weights = updates.layout, updates.weights
-
-        def tile(k: int) -> np.ndarray:
-            return updates.tiles[k]
-    else:
-        layout = Layout.of(_validate(updates))
-        weights = np.array([w for _, w in updates], dtype=np.float64)
-        buffer = np.zeros((len(updates), TILE), dtype=np.float64)
-        flats = [[arrays[name].reshape(-1) for name in layout.names] for arrays, _ in updates]
-
-        def tile(k: int) -> np.ndarray:
-            lo, hi = k * TILE, min((k + 1) * TILE, layout.size)
-            if hi - lo < TILE:
-                buffer[:, hi - lo :] = 0.0
-            for t, (t0, t1) in enumerate(zip(layout.offsets[:-1], layout.offsets[1:], strict=True)):
-                if t1 <= lo or t0 >= hi:
-                    continue
-                a, b = max(t0, lo), min(t1, hi)
-                for row, tensors in zip(buffer, flats, strict=True):
-                    np.copyto(row[a - lo : b - lo], tensors[t][a - t0 : b - t0])
-            return buffer
-
+    layout, weights, tile = _tiled(updates)
     shares = _shares(weights)
     flat = np.concatenate([np.dot(shares, tile(k)) for k in range(_n_tiles(layout))])
     # A NaN or inf in any update with a positive share makes its coordinate of the mean
@@ -238,15 +217,41 @@ def trimmed_mean(updates: Updates, trim_ratio: float) -> NamedArrays:
     return _coordinate_wise(updates, mean_of_middle)
 
 
-def aggregate(name: str, updates: Updates, *, trim_ratio: float = 0.1) -> NamedArrays:
+def krum(updates: Updates, byzantine: int) -> NamedArrays:
+    """The update closest to its neighbours (Krum, Blanchard et al., NeurIPS 2017).
+
+    Each update's score is the sum of its squared L2 distances to its n - f - 2 nearest
+    other updates (f = ``byzantine``, the updates assumed adversarial; at least one
+    neighbour); the update with the lowest score is returned as it is (the first on a
+    tie). Robust to f Byzantine updates when n >= 2f + 3; the experience weights are
+    ignored.
+    """
+    st, order = _krum_order(updates, byzantine)
+    return _row(st, order[0])
+
+
+def multi_krum(updates: Updates, byzantine: int) -> NamedArrays:
+    """FedAvg over the n - f updates with the lowest Krum scores (Multi-Krum; f =
+    ``byzantine``): Krum's robustness, with more of the honest updates averaged."""
+    st, order = _krum_order(updates, byzantine)
+    keep = np.sort(order[: max(1, len(st) - byzantine)])
+    return fedavg(_subset(st, keep))
+
+
+def aggregate(
+    name: str, updates: Updates, *, trim_ratio: float = 0.1, byzantine: int = 1
+) -> NamedArrays:
     """Aggregate with the strategy called ``name`` (one of ``STRATEGIES``).
 
-    ``trim_ratio`` is read by ``trimmed_mean`` only.
+    ``trim_ratio`` is read by ``trimmed_mean`` only, ``byzantine`` (f) by ``krum`` and
+    ``multi_krum`` only.
     """
     strategies: dict[str, Callable[[Updates], NamedArrays]] = {
         "fedavg": fedavg,
         "median": median,
         "trimmed_mean": lambda u: trimmed_mean(u, trim_ratio),
+        "krum": lambda u: krum(u, byzantine),
+        "multi_krum": lambda u: multi_krum(u, byzantine),
     }
     if name not in strategies:
         raise ValueError(f"unknown strategy {name!r}; expected one of {list(STRATEGIES)}")
@@ -293,6 +298,68 @@ def _shares(weights: np.ndarray) -> np.ndarray:
     scaled = np.ldexp(weights, -exponent)  # exact: a power of two; the largest in [0.5, 1)
     total = float(scaled.sum())  # at most n: finite
     return scaled / total
+
+
+def _tiled(updates: Updates) -> tuple[Layout, np.ndarray, Callable[[int], np.ndarray]]:
+    """(layout, weights, tile): ``tile(k)`` is float64 (n, TILE), coordinates
+    [k * TILE, (k + 1) * TILE) of every update, zero past the end. For a list, one buffer
+    is filled again for each tile (use a tile before asking for the next)."""
+    if isinstance(updates, StackedUpdates):
+        _check_weights(updates.weights)
+        stacked = updates
+        return stacked.layout, stacked.weights, lambda k: stacked.tiles[k]
+    layout = Layout.of(_validate(updates))
+    weights = np.array([w for _, w in updates], dtype=np.float64)
+    buffer = np.zeros((len(updates), TILE), dtype=np.float64)
+    flats = [[arrays[name].reshape(-1) for name in layout.names] for arrays, _ in updates]
+    bounds = list(zip(layout.offsets[:-1], layout.offsets[1:], strict=True))
+
+    def tile(k: int) -> np.ndarray:
+        lo, hi = k * TILE, min((k + 1) * TILE, layout.size)
+        if hi - lo < TILE:
+            buffer[:, hi - lo :] = 0.0
+        for t, (t0, t1) in enumerate(bounds):
+            if t1 <= lo or t0 >= hi:
+                continue
+            a, b = max(t0, lo), min(t1, hi)
+            for row, tensors in zip(buffer, flats, strict=True):
+                np.copyto(row[a - lo : b - lo], tensors[t][a - t0 : b - t0])
+        return buffer
+
+    return layout, weights, tile
+
+
+def _krum_order(updates: Updates, byzantine: int) -> tuple[StackedUpdates, np.ndarray]:
+    """The updates stacked, and their indices by increasing Krum score (ties by index)."""
+    if byzantine < 0:
+        raise ValueError(f"byzantine must be >= 0, got {byzantine}")
+    st = updates if isinstance(updates, StackedUpdates) else stack(updates)
+    _check_weights(st.weights)
+    n = len(st)
+    # Squared distances from a Gram matrix of the updates less the first (FL updates are
+    # close to each other: centring keeps the cancellation small).
+    gram = np.zeros((n, n))
+    for k in range(st.tiles.shape[0]):
+        centred = st.tiles[k] - st.tiles[k][0]
+        gram += centred @ centred.T
+    sq = np.diag(gram)
+    dist = np.maximum(sq[:, None] + sq[None, :] - 2.0 * gram, 0.0)
+    if not np.isfinite(dist).all():
+        _raise_non_finite(st)
+    neighbours = max(1, min(n - 1, n - byzantine - 2))
+    scores = np.array(
+        [np.sort(np.delete(dist[i], i))[:neighbours].sum() if n > 1 else 0.0 for i in range(n)]
+    )
+    return st, np.argsort(scores, kind="stable")
+
+
+def _row(st: StackedUpdates, i: int) -> NamedArrays:
+    flat = np.concatenate([st.tiles[k, i] for k in range(st.tiles.shape[0])])
+    return _split(flat, st.layout)
+
+
+def _subset(st: StackedUpdates, keep: np.ndarray) -> StackedUpdates:
+    return StackedUpdates(st.layout, np.ascontiguousarray(st.tiles[:, keep, :]), st.weights[keep])
 
 
 def _n_tiles(layout: Layout) -> int:

@@ -382,6 +382,18 @@ class FedServer(_Section):
     """Published models kept on disk and servable (the newest N); null keeps every one."""
 
 
+class Byzantine(_Section):
+    """UAVs that send adversarial updates, for measuring the robust strategies (the
+    simulated channel applies them; the live server never does)."""
+
+    attackers: Annotated[int, Field(ge=0)] = 0
+    """How many UAVs (the last ones) send adversarial updates instead of their own."""
+    attack: Literal["sign_flip", "scaled", "random", "stale"] = "sign_flip"
+    """``sign_flip``: base - (update - base); ``scaled``: that, stretched to the norm bound;
+    ``random``: base plus a random direction at the bound; ``stale``: the first global
+    model again. Every one is kept within ``server.max_update_ratio`` of the base."""
+
+
 class Federation(_Section):
     """Federated averaging and the lossy channel (Sections 4.2, 5.4-5.6)."""
 
@@ -394,9 +406,13 @@ class Federation(_Section):
     """Probability that the global model's download to one UAV is lost."""
     send_paths: Annotated[int, Field(ge=1, le=8)] = 1
     """Independent paths each upload is sent over (duplicates removed at the server)."""
-    strategy: Literal["fedavg", "median", "trimmed_mean"] = "fedavg"
+    strategy: Literal["fedavg", "median", "trimmed_mean", "krum", "multi_krum"] = "fedavg"
     trim_ratio: Annotated[float, Field(ge=0, lt=0.5)] = 0.1
     """Share trimmed from each end, trimmed_mean."""
+    krum_byzantine: Annotated[int, Field(ge=0)] = 1
+    """Updates krum and multi_krum assume adversarial (their f)."""
+    byzantine: Byzantine = Byzantine()
+    """Simulated adversarial UAVs (the in-process channel only)."""
     server: FedServer = FedServer()
     """The live server's round settings (``fedserver serve``)."""
 

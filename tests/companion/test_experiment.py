@@ -195,3 +195,40 @@ def test_reevaluate_flies_the_evaluation_again_from_the_saved_models(sweep, caps
     assert "reevaluated" in again and model.stat().st_mtime_ns == model_mtime
     assert "re-evaluated 2 run(s)" in capsys.readouterr().out
     assert "0.123" not in (sweep / "baselines" / "evaluation.csv").read_text()
+
+
+def test_byzantine_crosses_every_strategy_with_no_one_two_attackers():
+    from companion.experiment import BYZANTINE_ATTACKS, BYZANTINE_STRATEGIES, NAMES
+
+    specs = settings("byzantine")
+
+    assert "byzantine" in NAMES and "byzantine" not in EXPERIMENTS  # not part of "all"
+    assert len(specs) == len(BYZANTINE_STRATEGIES) * (1 + 2 * len(BYZANTINE_ATTACKS))
+    assert all(s.n_agents == 5 and s.mode == "frl" for s in specs)
+    for strategy in BYZANTINE_STRATEGIES:
+        mine = {s.label: dict(s.overrides) for s in specs if s.label.startswith(f"{strategy}-")}
+        assert mine[f"{strategy}-none"] == {"federation.strategy": strategy}
+        assert mine[f"{strategy}-scaled-a2"] == {
+            "federation.strategy": strategy,
+            "federation.byzantine.attackers": 2,
+            "federation.byzantine.attack": "scaled",
+        }
+
+
+def test_byzantine_runs_end_to_end(tmp_path):
+    from companion.experiment import SweepOptions, execute_all, plan, write_outputs
+
+    opts = SweepOptions(
+        out=tmp_path, seeds=1, episodes=2, mission="quick", progress=False,
+        overrides={"learning.actor_hidden": [32], "learning.critic_hidden": [32]},
+    )  # fmt: skip
+    chosen = {"fedavg-none", "krum-sign_flip-a1", "median-stale-a2"}
+    specs = [s for s in plan("byzantine", opts) if s.setting.label in chosen]
+
+    execute_all(specs, opts)
+    folder = write_outputs("byzantine", specs, opts)
+
+    summary = rows(folder / "summary.csv")
+    assert {r["setting"] for r in summary} == chosen
+    assert all(r["success_last100"] != "" for r in summary)
+    assert len({s.key for s in specs}) == 3  # the attack is part of what decides a run

@@ -15,6 +15,7 @@ from fedserver import (
     median,
     participants,
 )
+from fedserver.channel import adversarial
 from missions.schema import Federation
 
 N_ROUNDS = 2000
@@ -246,3 +247,80 @@ def test_incompatible_local_model_is_rejected() -> None:
 
     with pytest.raises(IncompatibleUpdate, match=r"client 1: tensor 'actor.0.bias'"):
         channel.run_round(0, models, [1.0, 1.0], _global(), np.random.default_rng(0))
+
+
+# -- Byzantine UAVs (the issue "fedserver under attack", item 8) ---------------------------
+
+
+def _trained(seed: int) -> tuple[NamedArrays, NamedArrays, NamedArrays]:
+    """(first global, this round's base, a UAV's model trained from the base)."""
+    rng = np.random.default_rng(seed)
+    first = {
+        "w": rng.normal(size=(8, 8)).astype(np.float32),
+        "b": rng.normal(size=8).astype(np.float32),
+    }
+    base = {k: (v + rng.normal(0, 0.05, v.shape)).astype(np.float32) for k, v in first.items()}
+    own = {k: (v + rng.normal(0, 0.01, v.shape)).astype(np.float32) for k, v in base.items()}
+    return first, base, own
+
+
+def _distance(a: NamedArrays, b: NamedArrays) -> float:
+    return float(np.sqrt(sum(np.square(a[k].astype(np.float64) - b[k]).sum() for k in a)))
+
+
+@pytest.mark.parametrize("attack", ["sign_flip", "scaled", "random", "stale"])
+@pytest.mark.parametrize("ratio", [1.0, 0.01])
+def test_every_attack_passes_the_servers_norm_bound(attack: str, ratio: float) -> None:
+    first, base, own = _trained(1)
+
+    sent = adversarial(attack, own=own, base=base, first=first, bound_ratio=ratio,  # type: ignore[arg-type]
+                       rng=np.random.default_rng(0))  # fmt: skip
+
+    bound = ratio * _distance(base, {k: np.zeros_like(v) for k, v in base.items()})
+    assert _distance(sent, base) <= bound
+    assert all(sent[k].dtype == np.float32 and sent[k].shape == base[k].shape for k in base)
+
+
+def test_the_attacks_are_what_they_say() -> None:
+    first, base, own = _trained(2)
+    rng = np.random.default_rng(0)
+    kw = dict(own=own, base=base, first=first, bound_ratio=1.0, rng=rng)
+    norm_base = _distance(base, {k: np.zeros_like(v) for k, v in base.items()})
+
+    flipped = adversarial("sign_flip", **kw)  # type: ignore[arg-type]
+    scaled = adversarial("scaled", **kw)  # type: ignore[arg-type]
+    stale = adversarial("stale", **kw)  # type: ignore[arg-type]
+    random = adversarial("random", **kw)  # type: ignore[arg-type]
+
+    for k in base:
+        np.testing.assert_allclose(flipped[k], 2 * base[k] - own[k], atol=1e-6)
+        np.testing.assert_array_equal(stale[k], first[k])
+    assert _distance(scaled, base) == pytest.approx(0.999 * norm_base, rel=1e-4)
+    assert _distance(random, base) == pytest.approx(0.999 * norm_base, rel=1e-4)
+    # Scaled is the flipped direction.
+    cos = sum(float(((scaled[k] - base[k]) * (flipped[k] - base[k])).sum()) for k in base)
+    assert cos > 0
+
+
+def test_the_last_uavs_attack_and_the_rest_is_unchanged() -> None:
+    cfg = Federation(byzantine={"attackers": 1, "attack": "sign_flip"})  # type: ignore[arg-type]
+    channel = SimulatedChannel(cfg, 3)
+    base = {k: np.ones_like(v) for k, v in _global().items()}  # ||base|| sets the bound
+    models = [{k: v + np.float32(0.1 * (i + 1)) for k, v in base.items()} for i in range(3)]
+
+    result = channel.run_round(0, models, [1.0, 1.0, 1.0], base, np.random.default_rng(0))
+
+    assert channel.attackers == (2,)
+    assert result.new_global is not None
+    # uav3 sent base - 0.3 instead of base + 0.3: the mean is base + (0.1 + 0.2 - 0.3) / 3.
+    np.testing.assert_allclose(result.new_global["actor.0.bias"], 1.0, atol=1e-6)
+    honest = SimulatedChannel(Federation(), 3).run_round(
+        0, models, [1.0, 1.0, 1.0], base, np.random.default_rng(0)
+    )
+    assert honest.new_global is not None
+    np.testing.assert_allclose(honest.new_global["actor.0.bias"], 1.2, atol=1e-6)
+
+
+def test_more_attackers_than_uavs_is_refused() -> None:
+    with pytest.raises(ValueError, match="attackers: 4 of 3 UAVs"):
+        SimulatedChannel(Federation(byzantine={"attackers": 4}), 3)  # type: ignore[arg-type]

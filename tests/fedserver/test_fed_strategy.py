@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fedserver import IncompatibleUpdate, NamedArrays, aggregate, fedavg, median, trimmed_mean
-from fedserver.strategy import UpdateStack, stack
+from fedserver.strategy import UpdateStack, krum, multi_krum, stack
 from fedserver.weights import Layout
 
 
@@ -149,11 +149,11 @@ def test_aggregate_passes_trim_ratio_to_trimmed_mean() -> None:
 
 
 def test_aggregate_rejects_unknown_name() -> None:
-    with pytest.raises(ValueError, match=r"unknown strategy 'krum'"):
-        aggregate("krum", [(_model(1.0), 1.0)])
+    with pytest.raises(ValueError, match=r"unknown strategy 'bulyan'"):
+        aggregate("bulyan", [(_model(1.0), 1.0)])
 
 
-@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean"])
+@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean", "krum", "multi_krum"])
 def test_empty_updates_are_rejected(strategy: str) -> None:
     with pytest.raises(ValueError, match=r"empty list of updates"):
         aggregate(strategy, [])
@@ -176,7 +176,7 @@ def test_zero_weight_client_does_not_count() -> None:
     np.testing.assert_array_equal(out["actor.0.bias"], np.full(2, 1.0, np.float32))
 
 
-@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean"])
+@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean", "krum", "multi_krum"])
 def test_mismatched_shape_names_the_tensor(strategy: str) -> None:
     bad = _model(1.0)
     bad["actor.0.bias"] = np.zeros(3, np.float32)
@@ -307,3 +307,60 @@ def test_a_non_finite_value_in_a_stack_is_refused_naming_it(strategy: str) -> No
 
     with pytest.raises(IncompatibleUpdate, match=r"update 2 .*'b' has 1 non-finite"):
         aggregate(strategy, stack(updates))
+
+
+# -- Krum and Multi-Krum (the issue's item 8) ----------------------------------------------
+
+
+def _cluster_and_outliers() -> list[tuple[NamedArrays, float]]:
+    honest = [({"w": np.array([v, v], np.float32)}, 1.0) for v in (1.0, 1.1, 0.9, 1.05)]
+    return [*honest, ({"w": np.array([-50.0, 80.0], np.float32)}, 1000.0)]
+
+
+def test_krum_picks_the_update_closest_to_its_neighbours() -> None:
+    # f = 1: two neighbours each. 1.05 is 0.05 from both 1.0 and 1.1 (score 2 * 2 * 0.05^2);
+    # 1.0's nearest are 1.05 and 0.9 or 1.1 (2 * (0.05^2 + 0.1^2)).
+    out = krum(_cluster_and_outliers(), byzantine=1)
+
+    np.testing.assert_array_equal(out["w"], np.array([1.05, 1.05], np.float32))
+
+
+def test_krum_returns_an_update_as_it_is() -> None:
+    updates = _random_updates(7, np.float32)
+
+    out = krum(updates, byzantine=2)
+
+    assert any(all(np.array_equal(out[k], u[k]) for k in out) for u, _ in updates)
+    for k in out:
+        assert out[k].dtype == np.float32 and out[k].shape == updates[0][0][k].shape
+
+
+def test_multi_krum_averages_the_best_n_minus_f_by_their_experience() -> None:
+    updates = _cluster_and_outliers()
+
+    out = multi_krum(updates, byzantine=1)
+
+    np.testing.assert_allclose(out["w"], np.full(2, (1.0 + 1.1 + 0.9 + 1.05) / 4), rtol=1e-6)
+    assert fedavg(updates)["w"][0] < -40  # the outlier's claimed experience drags FedAvg
+
+
+@pytest.mark.parametrize("strategy", ["krum", "multi_krum"])
+def test_krum_gives_the_same_bits_stacked_or_listed(strategy: str) -> None:
+    updates = _random_updates(6, np.float32)
+
+    for name, value in aggregate(strategy, updates, byzantine=1).items():
+        np.testing.assert_array_equal(aggregate(strategy, stack(updates), byzantine=1)[name], value)
+
+
+def test_krum_of_one_update_is_that_update() -> None:
+    a = _model(2.0)
+
+    assert np.array_equal(krum([(a, 1.0)], byzantine=0)["actor.0.bias"], a["actor.0.bias"])
+
+
+def test_krum_refuses_a_non_finite_update() -> None:
+    updates = _random_updates(5, np.float32)
+    updates[3][0]["a"][0, 0] = np.nan
+
+    with pytest.raises(IncompatibleUpdate, match=r"update 3 .*'a' has 1 non-finite"):
+        krum(updates, byzantine=1)
