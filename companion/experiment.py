@@ -726,8 +726,58 @@ def write_outputs(name: str, specs: Sequence[RunSpec], opts: SweepOptions) -> Pa
             TITLES[name],
             threshold,
         )
+    if name == "byzantine":
+        md += ["", *_byzantine_table(rows)]
+        # One figure per strategy: its honest run against each attack.
+        for strategy in BYZANTINE_STRATEGIES:
+            mine = [label for label in labels if label.startswith(f"{strategy}-")]
+            if mine:
+                plot_sweep(
+                    [
+                        (
+                            label,
+                            _stack(curves[label], "score_avg100"),
+                            np.stack([rolling_mean(c["success"]) for c in curves[label]]),
+                        )
+                        for label in mine
+                    ],
+                    folder / f"{name}-{strategy}.png",
+                    f"{TITLES[name]}: {strategy}",
+                    threshold,
+                )
     (folder / "summary.md").write_text("\n".join(md) + "\n")
     return folder
+
+
+def _byzantine_table(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Success over the last 100 episodes (mean ± standard error over seeds) by strategy and
+    attack, and its change from the strategy's own run with no attacker, in points."""
+    by_label = {r["setting"]: r for r in rows}
+    columns = [(k, a) for k in (1, 2) for a in BYZANTINE_ATTACKS]
+    out = [
+        "Success over the last 100 episodes (mean ± s.e. over seeds; in brackets, points "
+        "from the same strategy with no attacker):",
+        "",
+        "| strategy | no attacker | " + " | ".join(f"{a}, {k} of 5" for k, a in columns) + " |",
+        "|---" * (2 + len(columns)) + "|",
+    ]
+    for strategy in BYZANTINE_STRATEGIES:
+        honest = by_label.get(f"{strategy}-none")
+        cells = [_success_cell(honest, None)]
+        for k, a in columns:
+            cells.append(_success_cell(by_label.get(f"{strategy}-{a}-a{k}"), honest))
+        out.append(f"| {strategy} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _success_cell(row: dict[str, Any] | None, honest: dict[str, Any] | None) -> str:
+    if row is None:
+        return ""
+    se = row["success_se"]
+    text = f"{row['success_last100']:.3f}" + ("" if math.isnan(se) else f" ± {se:.3f}")
+    if honest is not None:
+        text += f" ({100 * (row['success_last100'] - honest['success_last100']):+.1f})"
+    return text
 
 
 def _stack(runs: list[dict[str, np.ndarray]], key: str) -> np.ndarray:

@@ -232,3 +232,8 @@ def test_byzantine_runs_end_to_end(tmp_path):
     assert {r["setting"] for r in summary} == chosen
     assert all(r["success_last100"] != "" for r in summary)
     assert len({s.key for s in specs}) == 3  # the attack is part of what decides a run
+    table = (folder / "summary.md").read_text()
+    assert "| strategy | no attacker | sign_flip, 1 of 5 |" in table
+    assert "| krum |" in table and "| multi_krum |" in table
+    for strategy in ("fedavg", "krum", "median"):
+        assert (folder / f"byzantine-{strategy}.png").stat().st_size > 1000
