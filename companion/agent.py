@@ -57,9 +57,8 @@ from companion.safety import obstacle_filter, separation_filter
 from companion.swarm_link import SwarmLink
 from companion.virtual_gas import VirtualGas
 from missions import Mission
-from sim_vehicle import sensor_offsets
-from sim_vehicle.plume import arrival_concentration, make_plume
-from sim_vehicle.world import ARRIVAL_RADIUS_FRACTION
+from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, arrival_concentration, make_plume
+from swarm_common.sensors import sensor_offsets
 
 __all__ = ["Agent", "FlyOptions", "LiveReadings", "arrival_level"]
 

@@ -9,7 +9,7 @@ with a breach action, reads it all back and refuses to fly (``LinkError`` naming
 differs) unless the autopilot holds exactly what was written.
 
 What is written (``autopilot_fence``; the area in lat/lon through the mission's origin,
-``GeodeticFrame``, the conversion ``sim_vehicle`` and the link use):
+``swarm_common.geodesy.GeodeticFrame``, the conversion ``sim_vehicle`` and the link use):
 
 - both flavours: one inclusion polygon (MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 5001,
   param 1 = its vertex count, MAV_FRAME_GLOBAL) with the mission protocol and
@@ -37,7 +37,7 @@ from typing import Any, Literal
 
 from companion.link import MAV, Flavour, LinkError, MissionItem, VehicleLink
 from missions import Mission
-from sim_vehicle.payload import GeodeticFrame
+from swarm_common.geodesy import GeodeticFrame
 
 __all__ = [
     "DEFAULT_ACTION",

@@ -371,7 +371,7 @@ class _ProgressLine:
 def _swarm_link(args: argparse.Namespace, link: VehicleLink, mission: Mission) -> SwarmLink:
     """The position sharing of ``--swarm-listen``/``--swarm-peer``, under the vehicle's id."""
     from companion.swarm_link import SwarmLink
-    from sim_vehicle.payload import GeodeticFrame
+    from swarm_common.geodesy import GeodeticFrame
 
     for url in (args.swarm_listen, *args.swarm_peer):
         _check_url("pymavlink", url)

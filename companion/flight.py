@@ -19,7 +19,8 @@ from companion.actions import STAY, velocity_setpoints
 from companion.perception import PerceptionConfig, build_state, onboard_arrived, reward
 from companion.safety import obstacle_filter, separation_filter
 from missions import Mission
-from sim_vehicle import Readings, Swarm, sensor_offsets
+from sim_vehicle import Readings, Swarm
+from swarm_common.sensors import sensor_offsets
 
 ArrivalTest = Literal["truth", "onboard"]
 

@@ -12,7 +12,7 @@ What it does, as a companion computer on a real vehicle should (../shared/MAVLIN
 - asks for the telemetry it needs at the rates it needs: SET_MESSAGE_INTERVAL per message,
   and for ArduPilot (whose default stream rates are 0) REQUEST_DATA_STREAM too;
 - decodes the payload (gas, nearest object, neighbours; docs/payload.md) with
-  ``sim_vehicle.payload.PayloadDecoder``, the contract's one reader;
+  ``swarm_common.payload.PayloadDecoder``, the contract's one reader;
 - keeps the vehicle clock: ``time_boot_ms`` of the latest position and how fast it runs
   against the wall (a SITL at ``--speedup 5`` runs 5x), so that timeouts and setpoint
   pacing are judged on the vehicle's time;
@@ -45,7 +45,8 @@ import numpy as np
 from pymavlink import mavutil
 
 from missions import Mission
-from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
+from swarm_common.geodesy import GeodeticFrame
+from swarm_common.payload import PayloadDecoder
 
 Flavour = Literal["px4", "ardupilot"]
 

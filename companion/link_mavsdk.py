@@ -24,7 +24,7 @@ What MAVSDK's plugins give and what they do not (checked against MAVSDK-Python 4
   (NaN arrives as ``null``). With ``raw_messages=True`` (the default) the link subscribes
   to HEARTBEAT, GLOBAL_POSITION_INT and the payload messages (docs/payload.md): the clock
   is GLOBAL_POSITION_INT's ``time_boot_ms`` and its rate against the wall (``speedup``), as
-  in ``MavlinkLink``; the payload goes through ``sim_vehicle.payload.PayloadDecoder``; the
+  in ``MavlinkLink``; the payload goes through ``swarm_common.payload.PayloadDecoder``; the
   heartbeat time is the last autopilot HEARTBEAT's. ``command()`` (COMMAND_LONG, waiting
   for the ACK) and ``request_home()`` (GET_HOME_POSITION, not waiting) go through
   MavlinkDirect too.
@@ -94,7 +94,8 @@ from companion.link import (
     valid_fix,
 )
 from missions import Mission
-from sim_vehicle.payload import GeodeticFrame, PayloadDecoder
+from swarm_common.geodesy import GeodeticFrame
+from swarm_common.payload import PayloadDecoder
 
 __all__ = ["MavsdkLink", "flight_mode_name"]
 

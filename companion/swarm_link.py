@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 from pymavlink import mavutil
 
-from sim_vehicle.payload import GeodeticFrame, PayloadDecoder, encode_neighbours
+from swarm_common.geodesy import GeodeticFrame
+from swarm_common.payload import PayloadDecoder, encode_neighbours
 
 __all__ = ["SwarmLink"]
 

@@ -1,6 +1,6 @@
 """A virtual gas sensor, for a SITL or a flight controller without a gas sensor.
 
-``--gas virtual`` samples the mission's plume model (the same ``sim_vehicle`` code the
+``--gas virtual`` samples the mission's plume model (the same ``swarm_common`` code the
 simulator uses) at the position the autopilot reports, at every sensor offset, with the
 mission's sensor noise. The leak must be where the mission says: every
 ``world.sources[]`` needs a fixed ``position``. A real site's terrain is unknown here, so a
@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from missions import Mission
-from sim_vehicle.plume import make_plume
-from sim_vehicle.sensors import GasSensors, noise_std, sensor_offsets
+from swarm_common.plume import make_plume
+from swarm_common.sensors import GasSensors, noise_std, sensor_offsets
 
 __all__ = ["VirtualGas"]
 

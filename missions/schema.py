@@ -210,7 +210,7 @@ class Plume(_Section):
     @model_validator(mode="after")
     def _wind_for_gaussian(self) -> Plume:
         # The gaussian plume lies along the wind; with no wind it has no direction and its
-        # concentration blows up (sim_vehicle.plume refuses below the same 1e-6 m/s).
+        # concentration blows up (swarm_common.plume refuses below the same 1e-6 m/s).
         if self.model == "gaussian" and math.hypot(*self.wind) < 1e-6:
             raise ValueError(
                 f"wind: the gaussian model needs a non-zero wind, got {list(self.wind)}"

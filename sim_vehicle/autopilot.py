@@ -27,9 +27,9 @@ import numpy as np
 import pymap3d  # type: ignore[import-untyped]  # ships no type hints
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim_vehicle._arrays import FloatArray
 from sim_vehicle.fence import SET_CONFIRMED_AS_REAL32, Geofence
 from sim_vehicle.mission_protocol import MISSION_MESSAGES, MissionStore
+from swarm_common.arrays import FloatArray
 
 __all__ = [
     "ARDUCOPTER_MODES",

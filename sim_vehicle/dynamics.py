@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from sim_vehicle._arrays import FloatArray, points_array, row_norms
+from swarm_common.arrays import FloatArray, points_array, row_norms
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,7 +31,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from missions import Mission
 from sim_vehicle import dynamics
-from sim_vehicle._arrays import BoolArray, FloatArray
 from sim_vehicle.autopilot import (
     CHANNELS,
     PROFILES,
@@ -41,15 +40,11 @@ from sim_vehicle.autopilot import (
     Message,
 )
 from sim_vehicle.dynamics import PointMassState
-from sim_vehicle.payload import (
-    GeodeticFrame,
-    encode_gas,
-    encode_layout,
-    encode_nearest,
-    encode_neighbours,
-)
 from sim_vehicle.swarm import Swarm, colliding, nearest_objects
 from sim_vehicle.world import MapState, inside_area
+from swarm_common.arrays import BoolArray, FloatArray
+from swarm_common.geodesy import GeodeticFrame
+from swarm_common.payload import encode_gas, encode_layout, encode_nearest, encode_neighbours
 
 __all__ = ["LinkCounters", "MavlinkServer", "PortPlan", "SimWorld"]
 

@@ -14,10 +14,10 @@ from scipy.spatial.distance import cdist
 
 from missions import Mission
 from sim_vehicle import dynamics
-from sim_vehicle._arrays import BoolArray, FloatArray, points_array, row_norms
 from sim_vehicle.dynamics import PointMassState
-from sim_vehicle.sensors import GasSensors, sensor_offsets
 from sim_vehicle.world import MapState, Towers, generate_map, start_positions
+from swarm_common.arrays import BoolArray, FloatArray, points_array, row_norms
+from swarm_common.sensors import GasSensors, sensor_offsets
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,7 @@ import numpy.typing as npt
 from scipy.spatial.distance import cdist
 
 from missions import schema
-from sim_vehicle._arrays import FloatArray, frozen_array, points_array
+from swarm_common.arrays import FloatArray, frozen_array, points_array
 
 Bounds = tuple[tuple[float, float], tuple[float, float]]
 """((east_min, east_max), (north_min, north_max)), metres, as ``Area.bounds`` gives it."""

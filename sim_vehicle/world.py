@@ -15,10 +15,15 @@ import numpy as np
 import numpy.typing as npt
 
 from missions import Mission
-from sim_vehicle._arrays import BoolArray, FloatArray, frozen_array, points_array, row_norms
-from sim_vehicle.plume import Plume, arrival_concentration, make_plume
-from sim_vehicle.sensors import noise_std, sensor_offsets
 from sim_vehicle.terrain import Terrain
+from swarm_common.arrays import BoolArray, FloatArray, frozen_array, points_array, row_norms
+from swarm_common.plume import (
+    ARRIVAL_RADIUS_FRACTION,
+    Plume,
+    arrival_concentration,
+    make_plume,
+)
+from swarm_common.sensors import noise_std, sensor_offsets
 
 _BATCH = 256
 """Candidates drawn at once by the rejection samplers."""
@@ -172,12 +177,6 @@ def _draw_towers(mission: Mission, sources_en: FloatArray, rng: np.random.Genera
         f"{cfg.source_clearance} m (world.obstacles.source_clearance) from the sources and "
         f"{2.0 * cfg.radius + 2.0:g} m apart; lower the count or the clearance"
     )
-
-
-ARRIVAL_RADIUS_FRACTION = 0.9
-"""The automatic on-board arrival level is the plume's highest concentration at this share of
-the success threshold from the source: a little inside it, so that noise rarely declares a
-UAV that is still outside."""
 
 
 def generate_map(mission: Mission, rng: np.random.Generator) -> MapState:

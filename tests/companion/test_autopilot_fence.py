@@ -37,7 +37,7 @@ from companion.train import make_policy
 from companion.weights import save_checkpoint
 from missions import Mission, load_mission
 from sim_vehicle.autopilot import REAL32
-from sim_vehicle.payload import GeodeticFrame
+from swarm_common.geodesy import GeodeticFrame
 
 FENCE = 1  # MAV_MISSION_TYPE_FENCE
 HOUSE = [[-28.0, -28.0], [28.0, -28.0], [28.0, 8.0], [0.0, 28.0], [-28.0, 8.0]]

@@ -14,7 +14,7 @@ from companion.perception import (
     sensed_gradient,
 )
 from missions.schema import Sensors
-from sim_vehicle import sensor_offsets
+from swarm_common.sensors import sensor_offsets
 
 OFFSETS = sensor_offsets(Sensors())  # edges12, the default: 12 sensors + 4 = 16 values
 

@@ -20,8 +20,8 @@ from test_mavlink_endpoints import SPEEDUP, Client
 
 from missions import load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
-from sim_vehicle.payload import PayloadDecoder
-from sim_vehicle.sensors import sensor_offsets
+from swarm_common.payload import PayloadDecoder
+from swarm_common.sensors import sensor_offsets
 
 SEED = 80
 CLIMB = 10.0

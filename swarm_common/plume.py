@@ -1,7 +1,9 @@
 """Gas plume models: concentration at points in local ENU metres.
 
 Two models share one interface, :class:`Plume`: the paper's isotropic field (stronger closer
-to the source) and a Gaussian plume carried by wind. Terrain does not shape the gas.
+to the source) and a Gaussian plume carried by wind. Terrain does not shape the gas. The
+simulated world and the companion's virtual gas sensor sample the same models, and both
+derive the on-board arrival level from ``arrival_concentration``.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from missions import schema
-from sim_vehicle._arrays import FloatArray, frozen_array, points_array, row_norms
+from swarm_common.arrays import FloatArray, frozen_array, points_array, row_norms
 
 _MIN_WIND_SPEED = 1e-6
 """m/s; a slower wind cannot carry a Gaussian plume (its concentration would blow up)."""
@@ -162,6 +164,12 @@ def make_plume(plume_cfg: schema.Plume, sources: npt.ArrayLike, strengths: npt.A
         sigma_initial=cfg.sigma_initial,
         upwind_decay=cfg.upwind_decay,
     )
+
+
+ARRIVAL_RADIUS_FRACTION = 0.9
+"""The automatic on-board arrival level is the plume's highest concentration at this share of
+the success threshold from the source: a little inside it, so that noise rarely declares a
+UAV that is still outside. The simulated world and the companion's arrival test both use it."""
 
 
 def fibonacci_sphere(n_points: int) -> FloatArray:

@@ -10,8 +10,8 @@ import numpy as np
 import numpy.typing as npt
 
 from missions import schema
-from sim_vehicle._arrays import FloatArray, frozen_array, points_array
-from sim_vehicle.plume import GaussianPlume, Plume
+from swarm_common.arrays import FloatArray, frozen_array, points_array
+from swarm_common.plume import GaussianPlume, Plume
 
 
 def _unit_rows(directions: list[tuple[float, float, float]]) -> FloatArray:

@@ -10,9 +10,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from missions import load_mission
-from sim_vehicle import Swarm, payload, sensor_offsets
-from sim_vehicle.payload import (
-    GeodeticFrame,
+from sim_vehicle import Swarm
+from swarm_common import payload
+from swarm_common.geodesy import GeodeticFrame
+from swarm_common.payload import (
     MalformedPayload,
     PayloadDecoder,
     PayloadError,
@@ -22,6 +23,7 @@ from sim_vehicle.payload import (
     encode_neighbours,
     encode_payload,
 )
+from swarm_common.sensors import sensor_offsets
 
 FRAME = GeodeticFrame(lat=36.3725, lon=127.3620, alt=60.0)
 ANGLE_TOLERANCE = math.radians(0.01)  # a float32 quaternion points far better than this

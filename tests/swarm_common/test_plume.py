@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from missions.schema import Plume as PlumeConfig
-from sim_vehicle import GaussianPlume, IsotropicPlume, arrival_concentration, make_plume
+from swarm_common.plume import GaussianPlume, IsotropicPlume, arrival_concentration, make_plume
 
 SOURCE = np.array([[5.0, -3.0, 12.0]])
 

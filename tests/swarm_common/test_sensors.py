@@ -8,14 +8,8 @@ import numpy as np
 import pytest
 
 from missions.schema import Sensors
-from sim_vehicle import (
-    GasSensors,
-    GaussianPlume,
-    IsotropicPlume,
-    body_spread,
-    noise_std,
-    sensor_offsets,
-)
+from swarm_common.plume import GaussianPlume, IsotropicPlume
+from swarm_common.sensors import GasSensors, body_spread, noise_std, sensor_offsets
 
 SOURCE = np.array([0.0, 0.0, 10.0])
 
