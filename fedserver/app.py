@@ -216,9 +216,10 @@ def create_app(
     app.state.f16z_cache = f16z_cache
     app.state.in_progress = in_progress
 
-    def refuse(request: Request, exc: ApiError) -> JSONResponse:
+    async def refuse(request: Request, exc: ApiError) -> JSONResponse:
         if not exc.counted:
-            coordinator.count_refusal(exc.code)
+            # A ledger write: off the event loop, which must not wait on a commit.
+            await run_in_threadpool(coordinator.count_refusal, exc.code)
         if exc.status not in (401, 404):
             log.warning("rejected %s %s: %s %s", request.method, request.url.path, exc.code, exc)
         headers = dict(exc.headers)
@@ -234,18 +235,18 @@ def create_app(
             f"{' '.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', '')}"
             for e in exc.errors()
         )
-        return refuse(request, ApiError("bad_request", problems))
+        return await refuse(request, ApiError("bad_request", problems))
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
-        return refuse(request, exc)
+        return await refuse(request, exc)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # The router's own answers (unknown path, wrong method) in the same shape.
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "bad_request")
         detail = f"{request.method} {request.url.path}: {exc.detail}"
-        return refuse(request, ApiError(code, detail, headers=exc.headers))
+        return await refuse(request, ApiError(code, detail, headers=exc.headers))
 
     def caller(authorization: Annotated[str | None, Header()] = None) -> str | None:
         """The client the bearer token belongs to (None when the server runs open)."""
@@ -403,7 +404,7 @@ def create_app(
                 try:
                     body, digest = await _read_body(request, limit, settings.body_timeout_s)
                 except _Dropped as dropped:
-                    coordinator.count_refusal("client_disconnected")
+                    await run_in_threadpool(coordinator.count_refusal, "client_disconnected")
                     log.warning(
                         "client %s dropped its upload after %d body bytes; nothing counted",
                         client,
