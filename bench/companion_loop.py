@@ -62,7 +62,7 @@ from companion.link import MavlinkLink
 from companion.onboard import OnboardLearner
 from companion.policy import ActorCritic
 from companion.ppo import PPO, PPOConfig, RolloutBuffer
-from companion.train import make_policy
+from companion.step import make_policy
 from companion.weights import load_checkpoint
 from missions import Mission, load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
@@ -86,9 +86,11 @@ class _TimedLearner(OnboardLearner):
         self.spans: list[tuple[float, float]] = []
         self._since: float | None = None
 
-    def next_state(self, state: np.ndarray, *, collided: bool, arrived: bool) -> None:
+    def next_state(
+        self, state: np.ndarray, *, reward: float, collided: bool, arrived: bool
+    ) -> None:
         was = self.updating
-        super().next_state(state, collided=collided, arrived=arrived)
+        super().next_state(state, reward=reward, collided=collided, arrived=arrived)
         if self.updating and not was:
             self._since = time.monotonic()
 

@@ -42,23 +42,17 @@ from typing import IO, Any, Literal, Protocol
 import numpy as np
 import torch
 
-from companion.actions import N_ACTIONS, STAY, best_direction, velocity_setpoints
+from companion.actions import N_ACTIONS, velocity_setpoints
 from companion.autopilot_fence import install_autopilot_fence
+from companion.geofence import Geofence
 from companion.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
 from companion.onboard import OnboardLearner
-from companion.perception import (
-    PerceptionConfig,
-    build_state,
-    onboard_arrived,
-    reward,
-    sensed_gradient,
-)
-from companion.safety import obstacle_filter, separation_filter
+from companion.perception import build_state, onboard_arrived, reward
+from companion.step import gradient_actions, intended_actions, perception_config, safe_actions
 from companion.swarm_link import SwarmLink
 from companion.virtual_gas import VirtualGas
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, arrival_concentration, make_plume
-from swarm_common.sensors import sensor_offsets
 
 __all__ = ["Agent", "FlyOptions", "LiveReadings", "arrival_level"]
 
@@ -185,17 +179,12 @@ class Agent:
         self.opt = options
         self.policy = policy
         self.learner = learner
+        self._move: tuple[int, np.ndarray] | None = None
+        """The last recorded move and the readings it was decided on (its reward waits for
+        the next ranging)."""
         self.virtual_gas = virtual_gas
-        self.cfg = PerceptionConfig(
-            sensor_offsets=sensor_offsets(mission.sensors),
-            uav_radius=mission.swarm.uav_radius,
-            state=mission.learning.state,
-            ranging_range=mission.sensors.ranging_range,
-            arrival_concentration=arrival_level(mission),
-            reward_clip=mission.learning.reward_clip,
-            collision_reward=mission.learning.collision_reward,
-            arrival_reward=mission.learning.arrival_reward,
-        )
+        self.cfg = perception_config(mission, arrival_level(mission))
+        self.fence = Geofence.from_mission(mission, options.setpoint_rate_hz)
         self._gen = torch.Generator().manual_seed(seed)
         self._shared = _Shared()
         self.interventions: Counter[str] = Counter()
@@ -439,11 +428,12 @@ class Agent:
                 self._command(np.zeros(3))
                 continue
             readings = self._readings(tel)
-            state = build_state(readings, self.cfg)
-            arrived = bool(onboard_arrived(readings.gas, self.cfg)[0])
+            state, arrived = self.observe(readings)
             if self.learner is not None:
-                collided = bool(readings.nearest_clearance[0] <= self.mission.swarm.uav_radius)
-                self.learner.next_state(state, collided=collided, arrived=arrived)
+                if self.learner.pending and self._move is not None:
+                    r, collided = self.move_reward(self._move, readings)
+                    self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
+                self._move = None
                 self.learner.poll()
             if arrived:
                 arrived_ms = tel.time_boot_ms
@@ -456,16 +446,14 @@ class Agent:
                 self._command(np.zeros(3))
                 continue
             wanted, logp, value = decided
-            action = self._safety_rules(wanted, readings, tel)
+            action = self.safe_action(wanted, readings, tel)
             velocity = velocity_setpoints(np.array([action]), self.mission.episode.speed)[0]
             self._command(velocity, send_now=True, tel=tel)
             # Telemetry in (the position this decision used arrived) -> setpoint out.
             self._decision_lag_ms.append(1e3 * (time.monotonic() - tel.received_wall))
             if self.learner is not None:
-                r = reward(
-                    np.array([action]), readings.gas, np.zeros(1, bool), np.zeros(1, bool), self.cfg
-                )
-                self.learner.record(state, action, logp, value, float(r[0]), action == wanted)
+                self.learner.record(state, action, logp, value, action == wanted)
+                self._move = (action, readings.gas)
             self._event("decision", t=elapsed_s, pos=_r(tel.pos_enu), action=int(action))
 
     def _await_resume(self, start_ms: int) -> bool:
@@ -520,7 +508,7 @@ class Agent:
             if self.learner is not None:
                 action, logp, value = self.learner.act(state)
             elif self.policy is None:
-                action = int(best_direction(sensed_gradient(readings.gas, self.cfg))[0])
+                action = int(gradient_actions(readings.gas, self.cfg)[0])
             else:
                 actions, logps, values = self.policy.act(state, self._gen, greedy=True)
                 action, logp, value = int(actions[0]), float(logps[0]), float(values[0])
@@ -534,39 +522,43 @@ class Agent:
             return None
         return action, logp, value
 
-    def _safety_rules(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
-        safety, ep = self.mission.safety, self.mission.episode
-        chosen = np.array([action])
-        if safety.obstacle_rule:
-            vel = tel.vel_enu if tel.vel_enu is not None else np.zeros(3)
-            chosen = obstacle_filter(
-                chosen,
-                vel[None, :],
-                readings.nearest_offset,
-                readings.nearest_clearance,
-                ep.speed,
-                ep.decision_period,
-                safety.max_accel,
-                self.mission.swarm.uav_radius + safety.obstacle_margin,
-            )
+    def observe(self, readings: LiveReadings) -> tuple[np.ndarray, bool]:
+        """Algorithm 1's state (1, d) of the readings, and the on-board arrival test."""
+        return build_state(readings, self.cfg), bool(onboard_arrived(readings.gas, self.cfg)[0])
+
+    def safe_action(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
+        """The offline episode's safety rules (``companion.step.safe_actions``) for this UAV,
+        with the neighbours its payload and the swarm link report, each on its move."""
         neighbours, moving = tel.neighbours, tel.neighbour_velocities
         if self.swarm is not None:
             shared, shared_vel = self.swarm.neighbours()
             neighbours, moving = np.vstack([neighbours, shared]), np.vstack([moving, shared_vel])
-        if safety.separation_rule and neighbours.shape[0] > 0 and tel.pos_enu is not None:
-            positions = np.vstack([tel.pos_enu[None, :], neighbours])
-            actions = np.concatenate([chosen, _intended_actions(moving, ep.speed)])
-            chosen = separation_filter(
-                positions,
-                actions,
-                ep.speed,
-                ep.decision_period,
-                safety.min_separation,
-                np.ones(positions.shape[0], dtype=bool),
-            )[:1]
+        position = tel.pos_enu if tel.pos_enu is not None else np.full(3, np.nan)
+        chosen = safe_actions(
+            self.mission,
+            np.array([action]),
+            velocities=(tel.vel_enu if tel.vel_enu is not None else np.zeros(3))[None, :],
+            nearest_offset=readings.nearest_offset,
+            nearest_clearance=readings.nearest_clearance,
+            positions=position[None, :],
+            active=np.ones(1, dtype=bool),
+            other_positions=neighbours if tel.pos_enu is not None else None,
+            other_actions=intended_actions(moving, self.mission.episode.speed),
+        )
         if int(chosen[0]) != action:
             self._intervene("safety_rule", f"action {action} -> {int(chosen[0])}")
         return int(chosen[0])
+
+    def move_reward(
+        self, move: tuple[int, np.ndarray], readings: LiveReadings
+    ) -> tuple[float, bool]:
+        """A move's reward once the next ``readings`` are in, and whether it collided:
+        Algorithm 2 with the collision in place of the move's reward, exactly as the
+        offline episode pays it. ``move``: (action flown, the (1, k) gas it was decided on)."""
+        collided = readings.nearest_clearance <= self.mission.swarm.uav_radius
+        action, gas_before = move
+        r = reward(np.array([action]), gas_before, collided, np.zeros(1, bool), self.cfg)
+        return float(r[0]), bool(collided[0])
 
     def swarm_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """This vehicle's position and its intended velocity, for the other companions:
@@ -681,75 +673,17 @@ class Agent:
             else:
                 next_wall = time.monotonic()
 
-    def _fence(self) -> tuple[np.ndarray, np.ndarray]:
-        """(low, high) of the fence inside the margin: east, north, height above home."""
-        (e0, e1), (n0, n1) = self.mission.area.bounds
-        m = self.mission.safety.geofence_margin
-        band = self.mission.area.altitude
-        mv = min(m, 0.25 * (band.max - band.min))  # a thin band keeps most of itself
-        return np.array([e0 + m, n0 + m, band.min + mv]), np.array([e1 - m, n1 - m, band.max - mv])
-
     def _limit(self, velocity: np.ndarray, tel: Telemetry) -> np.ndarray:
-        """Speed limit, then the geofence: stop before the fence, fly back if outside."""
-        safety = self.mission.safety
-        v = np.array(velocity, dtype=np.float64)
-        speed = float(np.linalg.norm(v))
-        if speed > safety.max_speed:
-            v *= safety.max_speed / speed
+        """Speed limit, then the geofence (``companion.geofence``) at the newest position."""
         assert tel.pos_enu is not None
-        pos = np.array([tel.pos_enu[0], tel.pos_enu[1], tel.relative_alt or 0.0])
-        low, high = self._fence()
-        accel = 0.5 * safety.max_accel  # margin on the autopilot's braking
-        latency = 2.0 / self.opt.setpoint_rate_hz
-        for axis in range(3):
-            if pos[axis] < low[axis]:
-                v[axis] = max(v[axis], min(1.0, low[axis] - pos[axis] + 0.2))
-            elif pos[axis] > high[axis]:
-                v[axis] = min(v[axis], -min(1.0, pos[axis] - high[axis] + 0.2))
-            elif v[axis] > 0:
-                room = max(0.0, high[axis] - pos[axis])
-                v[axis] = min(v[axis], _stoppable(room, accel, latency))
-            elif v[axis] < 0:
-                room = max(0.0, pos[axis] - low[axis])
-                v[axis] = max(v[axis], -_stoppable(room, accel, latency))
-        if self.mission.area.polygon is not None:
-            v[:2] = self._polygon_limit(v[:2], pos[:2], accel, latency)
-        return v
-
-    def _polygon_limit(
-        self, v: np.ndarray, pos: np.ndarray, accel: float, latency: float
-    ) -> np.ndarray:
-        """The horizontal velocity inside a polygon area (the box above is its bounding box)."""
-        area, margin = self.mission.area, self.mission.safety.geofence_margin
-        edges = _edges(area.polygon)  # type: ignore[arg-type]
-        dist, normal = _nearest_edge(edges, pos)
-        inside = area.contains(float(pos[0]), float(pos[1]))
-        inward = normal if inside else -normal
-        if not inside or dist < margin:
-            # Outside, or in the margin band: only motion away from the nearest edge, and
-            # from outside a push back in.
-            out = v - min(0.0, float(v @ inward)) * inward
-            if not inside:
-                out = out + inward * min(1.0, dist + 0.2)
-            return out
-        speed = float(np.linalg.norm(v))
-        if speed == 0.0:
-            return v
-        room = max(0.0, _ray_to_edges(edges, pos, v / speed) - margin)
-        return v * min(1.0, _stoppable(room, accel, latency) / speed)
+        position = np.array([tel.pos_enu[0], tel.pos_enu[1], tel.relative_alt or 0.0])
+        return self.fence.limit(velocity, position)
 
     def _track_fence(self, tel: Telemetry) -> None:
         if tel.pos_enu is None:
             return
-        (e0, e1), (n0, n1) = self.mission.area.bounds
-        e, n = float(tel.pos_enu[0]), float(tel.pos_enu[1])
-        out = max(e0 - e, e - e1, n0 - n, n - n1, 0.0)
-        area = self.mission.area
-        if area.polygon is not None and not area.contains(e, n):
-            out = max(out, _nearest_edge(_edges(area.polygon), np.array([e, n]))[0])
-        if tel.relative_alt is not None and tel.landed_state == 2:
-            out = max(out, tel.relative_alt - self.mission.area.altitude.max)
-        self.max_excursion = max(self.max_excursion, out)
+        up = tel.relative_alt if tel.landed_state == MAV.MAV_LANDED_STATE_IN_AIR else None
+        self.max_excursion = max(self.max_excursion, self.fence.excursion(tel.pos_enu[:2], up))
 
     def _jitter_ms(self) -> float | None:
         """p99 of |interval - target| between setpoints, wall ms."""
@@ -785,19 +719,6 @@ class Agent:
             self._log.flush()
 
 
-def _intended_actions(velocities: np.ndarray, speed: float) -> np.ndarray:
-    """(m,) the move each neighbour is on from its (m, 3) velocity: the action best aligned
-    with it, or stay below a quarter of the mission's speed (how the separation rule
-    predicts the others, as training knows their actions)."""
-    v = np.asarray(velocities, dtype=np.float64).reshape(-1, 3)
-    norm = np.linalg.norm(v, axis=1)
-    moving = norm >= 0.25 * speed
-    actions = np.full(v.shape[0], STAY, dtype=np.int64)
-    if moving.any():
-        actions[moving] = best_direction(v[moving] / norm[moving, None])
-    return actions
-
-
 def _latest_reason(texts: tuple[str, ...]) -> str:
     """The autopilot's latest word on why it will not arm or fly (``PreArm: ...``, ``Arm:
     ...``, a mode change refused), or its latest message at all; "" when it said nothing."""
@@ -806,47 +727,6 @@ def _latest_reason(texts: tuple[str, ...]) -> str:
         if low.startswith(("prearm", "arm", "preflight")) or "fail" in low or "need" in low:
             return text
     return texts[-1] if texts else ""
-
-
-def _edges(polygon: tuple[tuple[float, float], ...]) -> np.ndarray:
-    """(m, 2, 2) segments of a closed polygon."""
-    pts = np.asarray(polygon, dtype=np.float64)
-    return np.stack([pts, np.roll(pts, -1, axis=0)], axis=1)
-
-
-def _nearest_edge(edges: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
-    """Distance from p (2,) to the nearest segment, and the unit vector from it to p."""
-    a, b = edges[:, 0], edges[:, 1]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
-    closest = a + t[:, None] * ab
-    d = np.linalg.norm(p - closest, axis=1)
-    i = int(np.argmin(d))
-    away = p - closest[i]
-    if d[i] > 1e-9:
-        return float(d[i]), away / d[i]
-    n = np.array([-ab[i, 1], ab[i, 0]])
-    return 0.0, n / np.linalg.norm(n)
-
-
-def _ray_to_edges(edges: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
-    """Distance along the unit direction u (2,) from p to the first segment it meets."""
-    a, b = edges[:, 0], edges[:, 1]
-    e = b - a
-    denom = u[0] * e[:, 1] - u[1] * e[:, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        w = a - p
-        s = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / denom  # along the ray
-        t = (w[:, 0] * u[1] - w[:, 1] * u[0]) / denom  # along the edge
-    hit = (np.abs(denom) > 1e-12) & (s >= 0) & (t >= 0) & (t <= 1)
-    return float(s[hit].min()) if hit.any() else math.inf
-
-
-def _stoppable(room: float, accel: float, latency: float) -> float:
-    """Largest speed toward a wall ``room`` metres away that can still stop before it."""
-    # v * latency + v^2 / (2 a) <= room
-    a, b, c = 1.0 / (2.0 * accel), latency, -room
-    return float((-b + math.sqrt(b * b - 4 * a * c)) / (2 * a))
 
 
 def _r(v: np.ndarray | None) -> list[float] | None:

@@ -26,9 +26,9 @@ from companion.evaluate import (
 )
 from companion.link import LinkError
 from companion.plots import plot_final_positions, plot_scores
-from companion.policy import ActorCritic
-from companion.train import make_policy, train
-from companion.weights import CheckpointError, load_checkpoint
+from companion.step import load_policy, make_policy
+from companion.train import train
+from companion.weights import CheckpointError
 from missions import Mission, MissionError, load_mission, parse_overrides
 
 if TYPE_CHECKING:
@@ -243,27 +243,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_model(path: Path, mission: Mission) -> tuple[ActorCritic, Mission]:
-    weights, meta = load_checkpoint(path)
-    learning = mission.learning.model_copy(
-        update={
-            "state": meta.get("state", "paper"),
-            "actor_hidden": tuple(json.loads(meta["actor_hidden"])),
-            "critic_hidden": tuple(json.loads(meta["critic_hidden"])),
-        }
-    )
-    mission = mission.model_copy(update={"learning": learning})
-    policy = make_policy(mission, 1, int(meta["obs_dim"]), seed=0)
-    try:
-        policy.set_weights(0, weights)
-    except ValueError as exc:
-        raise CheckpointError(f"{path}: {exc}") from None
-    return policy, mission
-
-
 def _decider(args: argparse.Namespace, mission: Mission) -> tuple[PolicyFn, Mission, str]:
     if args.model is not None:
-        policy, mission = _load_model(args.model, mission)
+        policy, mission = load_policy(args.model, mission)
         label = f"model {args.model} ({'sampled' if args.sample else 'greedy'})"
         return model_policy(policy, greedy=not args.sample, seed=args.seed), mission, label
     if args.policy == "gradient":
@@ -398,9 +380,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     policy = None
     resume = args.checkpoint if args.checkpoint is not None and args.checkpoint.exists() else None
     if resume is not None or args.model is not None:
-        policy, mission = _load_model(resume or args.model, mission)
+        policy, mission = load_policy(resume or args.model, mission)
     elif args.learn:
-        from companion.flight import perception_config
+        from companion.step import perception_config
 
         obs_dim = perception_config(mission, arrival_concentration=1.0).state_size
         policy = make_policy(mission, 1, obs_dim, seed=0)
@@ -513,7 +495,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"    {result.env_steps} agent-steps in {result.wall_time_s:.0f} s -> {result.model_path}"
     )
     print(f"2/3 evaluation on {args.eval_episodes} unseen maps (greedy, on-board arrival test)")
-    policy, mission = _load_model(result.model_path, mission)
+    policy, mission = load_policy(result.model_path, mission)
     rows: list[tuple[str, EvalResult]] = []
     for label, decide in (
         ("FRL model", model_policy(policy)),

@@ -37,7 +37,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from companion.actions import N_ACTIONS, STAY
-from companion.flight import ArrivalTest, Flight, perception_config
+from companion.flight import ArrivalTest, Flight
+from companion.step import arrival_value, learner_rewards, perception_config
 from missions import Mission, load_mission
 from sim_vehicle import Swarm
 
@@ -106,11 +107,8 @@ class GasSearchParallelEnv(ParallelEnv):
             a: _observation_space(self.mission) for a in self.possible_agents
         }
         self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
-        self._arrival_value = (
-            gamma * self.mission.learning.arrival_reward / (1.0 - gamma)
-            if arrival_bonus == "absorbing"
-            else 0.0
-        )
+        learning = self.mission.learning.model_copy(update={"gamma": gamma})
+        self._arrival_value = arrival_value(learning) if arrival_bonus == "absorbing" else 0.0
         self._flight: Flight | None = None
 
     def observation_space(self, agent: str) -> spaces.Box[np.float32]:
@@ -183,7 +181,7 @@ class GasSearchParallelEnv(ParallelEnv):
         # collision is only a penalty and the UAV flies on, unlike the trainer's trajectory
         # cut (an agent removed from a PettingZoo episode cannot come back).
         done = out.live & ~flight.live
-        rewards = out.rewards + self._arrival_value * out.arrived
+        rewards = learner_rewards(out.rewards, out.arrived, self._arrival_value)
         distance = flight.readings.source_distance
         collided = flight.readings.collided
         observations: dict[str, Observation] = {}

@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from companion.actions import N_ACTIONS, best_direction
+from companion.actions import N_ACTIONS
 from companion.flight import ArrivalTest, Flight
-from companion.perception import sensed_gradient
 from companion.policy import ActorCritic
+from companion.step import gradient_actions
 from missions import Mission
 from sim_vehicle import Swarm
 
@@ -45,7 +45,7 @@ def gradient_policy() -> PolicyFn:
     """Baseline: the move best aligned with the sensed gas gradient."""
 
     def decide(obs: np.ndarray, flight: Flight) -> np.ndarray:
-        return best_direction(sensed_gradient(flight.readings.gas, flight.cfg))
+        return gradient_actions(flight.readings.gas, flight.cfg)
 
     return decide
 

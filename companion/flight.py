@@ -17,26 +17,11 @@ import numpy as np
 
 from companion.actions import STAY, velocity_setpoints
 from companion.perception import PerceptionConfig, build_state, onboard_arrived, reward
-from companion.safety import obstacle_filter, separation_filter
+from companion.step import perception_config, safe_actions
 from missions import Mission
 from sim_vehicle import Readings, Swarm
-from swarm_common.sensors import sensor_offsets
 
 ArrivalTest = Literal["truth", "onboard"]
-
-
-def perception_config(mission: Mission, arrival_concentration: float) -> PerceptionConfig:
-    """The perception settings a mission implies."""
-    return PerceptionConfig(
-        sensor_offsets=sensor_offsets(mission.sensors),
-        uav_radius=mission.swarm.uav_radius,
-        state=mission.learning.state,
-        ranging_range=mission.sensors.ranging_range,
-        arrival_concentration=arrival_concentration,
-        reward_clip=mission.learning.reward_clip,
-        collision_reward=mission.learning.collision_reward,
-        arrival_reward=mission.learning.arrival_reward,
-    )
 
 
 @dataclass(frozen=True)
@@ -102,28 +87,15 @@ class Flight:
         """Fly one decision period with the policy's actions for every UAV."""
         ep = self.mission.episode
         live = self.live
-        actions = np.where(live, np.asarray(policy_actions, dtype=np.int64), STAY)
-        safety = self.mission.safety
-        if safety.obstacle_rule:
-            actions = obstacle_filter(
-                actions,
-                self.readings.velocities,
-                self.readings.nearest_offset,
-                self.readings.nearest_clearance,
-                ep.speed,
-                ep.decision_period,
-                safety.max_accel,
-                self.mission.swarm.uav_radius + safety.obstacle_margin,
-            )
-        if safety.separation_rule:
-            actions = separation_filter(
-                self.readings.positions,
-                actions,
-                ep.speed,
-                ep.decision_period,
-                self.mission.safety.min_separation,
-                ~self.crashed,
-            )
+        actions = safe_actions(
+            self.mission,
+            np.where(live, np.asarray(policy_actions, dtype=np.int64), STAY),
+            velocities=self.readings.velocities,
+            nearest_offset=self.readings.nearest_offset,
+            nearest_clearance=self.readings.nearest_clearance,
+            positions=self.readings.positions,
+            active=~self.crashed,
+        )
         learnable = live & (actions == np.asarray(policy_actions))
         gas_before = self.readings.gas
         self.readings = self.swarm.step(velocity_setpoints(actions, ep.speed))

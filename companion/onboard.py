@@ -27,6 +27,7 @@ import torch
 from companion.learner_process import LearnerFailed, LearnerProcess
 from companion.policy import ActorCritic
 from companion.ppo import PPOConfig, RolloutBuffer
+from companion.step import arrival_value, learner_rewards
 from fedserver.client import BackgroundClient
 from fedserver.weights import NamedArrays
 from missions import Mission
@@ -60,7 +61,7 @@ class OnboardLearner:
         lc = mission.learning
         self.cfg = PPOConfig.from_learning(lc)
         self._buffer = RolloutBuffer(lc.horizon, 1, policy.obs_dim)
-        self._arrival_value = self.cfg.gamma * lc.arrival_reward / (1.0 - self.cfg.gamma)
+        self._arrival_value = arrival_value(lc)
         self._lock = threading.Lock()
         self._seed = seed
         self.federation = federation
@@ -77,7 +78,7 @@ class OnboardLearner:
         """What the last failure was, for the flight's operator."""
         self._experience = 0
         self._gen = torch.Generator().manual_seed(seed)
-        self._last: tuple[np.ndarray, int, float, float, float, bool] | None = None
+        self._last: tuple[np.ndarray, int, float, float, bool] | None = None
         self._out = False  # an update is with the learner process
         self._global_while_out = False  # a global model came while it was
         self._proc: LearnerProcess | None = self._start()
@@ -104,32 +105,33 @@ class OnboardLearner:
             return float(self.policy.values(state)[0])
 
     def record(
-        self,
-        state: np.ndarray,
-        action: int,
-        logp: float,
-        value: float,
-        reward: float,
-        learnable: bool,
+        self, state: np.ndarray, action: int, logp: float, value: float, learnable: bool
     ) -> None:
-        """One decision: (1, d) state, the action flown, and its Algorithm 2 reward.
+        """One decision: (1, d) state and the action flown.
 
-        The transition is stored once the next state is known (``next_state``), which also
-        brings the collision penalty that only the next ranging can show.
+        The transition is stored once the next state is known (``next_state``), with the
+        action's reward, which needs the next ranging to tell a collision.
         """
-        self._last = (state, action, logp, value, reward, learnable)
+        self._last = (state, action, logp, value, learnable)
 
-    def next_state(self, state: np.ndarray, *, collided: bool, arrived: bool) -> None:
-        """The state after the last recorded decision; stores that transition."""
+    @property
+    def pending(self) -> bool:
+        """A recorded decision waits for its next state."""
+        return self._last is not None
+
+    def next_state(
+        self, state: np.ndarray, *, reward: float, collided: bool, arrived: bool
+    ) -> None:
+        """The state after the last recorded decision and that decision's Algorithm 2
+        reward (collision penalty included: ``companion.perception.reward``, as offline);
+        stores the transition, paid the arrived state's value when it arrived
+        (``companion.step.learner_rewards``, as offline)."""
         if self._last is None:
             return
-        s, a, logp, v, r, learnable = self._last
+        s, a, logp, v, learnable = self._last
         self._last = None
-        if collided:
-            r += self.mission.learning.collision_reward
         done = collided or arrived
-        if arrived:
-            r += self._arrival_value
+        r = float(learner_rewards(np.array([reward]), np.array([arrived]), self._arrival_value)[0])
         self._buffer.add(
             s,
             np.array([a]),

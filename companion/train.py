@@ -32,11 +32,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from companion.actions import N_ACTIONS
 from companion.federation import HttpFederation
 from companion.flight import Flight
 from companion.policy import ActorCritic
 from companion.ppo import PPO, PPOConfig, RolloutBuffer
+from companion.step import arrival_value, learner_rewards, make_policy
 from companion.weights import model_nbytes, save_checkpoint
 from fedserver.channel import SimulatedChannel
 from missions import Mission
@@ -64,11 +64,6 @@ CSV_FIELDS = (
     "source_north",
     "source_up",
 )
-
-
-def make_policy(mission: Mission, n_models: int, obs_dim: int, seed: int) -> ActorCritic:
-    lc = mission.learning
-    return ActorCritic(n_models, obs_dim, N_ACTIONS, lc.actor_hidden, lc.critic_hidden, seed)
 
 
 @dataclass(frozen=True)
@@ -132,12 +127,7 @@ def train(
     horizon = mission.learning.horizon
     buffer = RolloutBuffer(horizon if not shared else mission.episode.max_steps, n, obs_dim)
     experience = np.zeros(n, dtype=np.int64)
-    # An arrived UAV holds and earns arrival_reward on every later step (Algorithm 2, stay
-    # at the target). Those steps are not the policy's, so the learner ends the trajectory
-    # at arrival and is paid their discounted sum instead: the value of the absorbing state.
-    # Paying only one +1 would make a UAV that orbits the source, collecting shaping reward,
-    # worth more than one that arrives.
-    arrival_value = cfg.gamma * mission.learning.arrival_reward / (1.0 - cfg.gamma)
+    arrived_worth = arrival_value(mission.learning)
     recent: deque[float] = deque(maxlen=100)
     env_steps = 0
     t0 = time.perf_counter()
@@ -171,7 +161,7 @@ def train(
                     out.actions,
                     logp,
                     values,
-                    out.rewards + arrival_value * out.arrived,
+                    learner_rewards(out.rewards, out.arrived, arrived_worth),
                     dones,
                     valid,
                     trunc_values,

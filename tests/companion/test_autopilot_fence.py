@@ -31,9 +31,8 @@ from companion.autopilot_fence import (
     fence_differences,
     install_autopilot_fence,
 )
-from companion.flight import perception_config
 from companion.link import LinkError, MavlinkLink, MissionItem
-from companion.train import make_policy
+from companion.step import make_policy, perception_config
 from companion.weights import save_checkpoint
 from missions import Mission, load_mission
 from sim_vehicle.autopilot import REAL32

@@ -23,7 +23,7 @@ from pymavlink import mavutil
 from companion.agent import Agent, FlyOptions
 from companion.cli import main
 from companion.link import MavlinkLink
-from companion.train import make_policy
+from companion.step import make_policy
 from fedserver.client import FedClient
 from fedserver.codec import save_file
 from fedserver.local import LocalServer
@@ -311,7 +311,7 @@ def test_a_policy_giving_nan_makes_the_vehicle_hold(sim: Sim) -> None:
 def test_learns_on_board_and_federates_with_a_real_server(tmp_path: Path) -> None:
     mission = load_mission("quick", RULES)
     sim = Sim("px4", mission=mission)
-    from companion.flight import perception_config
+    from companion.step import perception_config
 
     obs_dim = perception_config(mission, 1.0).state_size
     init = tmp_path / "init.safetensors"

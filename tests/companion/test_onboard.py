@@ -20,10 +20,9 @@ import numpy as np
 import pytest
 import torch
 
-from companion.flight import perception_config
 from companion.onboard import OnboardLearner
 from companion.policy import ActorCritic
-from companion.train import make_policy
+from companion.step import make_policy, perception_config
 from companion.weights import load_checkpoint
 from fedserver.weights import NamedArrays
 from missions import Mission, load_mission
@@ -73,11 +72,12 @@ def _fly(learner: OnboardLearner, decisions: int, rng: np.random.Generator) -> N
     d = learner.policy.obs_dim
     for _ in range(decisions):
         state = rng.normal(size=(1, d)).astype(np.float32)
-        learner.next_state(state, collided=False, arrived=False)
+        learner.next_state(state, reward=float(rng.normal()), collided=False, arrived=False)
         learner.poll()
         action, logp, value = learner.act(state)
-        learner.record(state, action, logp, value, float(rng.normal()), True)
-    learner.next_state(rng.normal(size=(1, d)).astype(np.float32), collided=False, arrived=False)
+        learner.record(state, action, logp, value, True)
+    last = rng.normal(size=(1, d)).astype(np.float32)
+    learner.next_state(last, reward=float(rng.normal()), collided=False, arrived=False)
 
 
 def _poll_until(learner: OnboardLearner, done: Callable[[], bool]) -> None:
@@ -223,9 +223,9 @@ PARENT = textwrap.dedent(
     """
     import sys, time, torch
     torch.set_num_threads(1)
-    from companion.flight import perception_config
+    from companion.step import perception_config
     from companion.onboard import OnboardLearner
-    from companion.train import make_policy
+    from companion.step import make_policy
     from missions import load_mission
 
     mission = load_mission("quick")

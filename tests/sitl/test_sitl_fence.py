@@ -136,8 +136,7 @@ def test_the_fence_is_written_and_read_back_on_a_real_arducopter(
 def leaver_model(tmp_path: Path, mission: Mission) -> Path:
     """A checkpoint whose greedy action is always "east" (as tests/companion's)."""
     from companion.actions import DIRECTIONS
-    from companion.flight import perception_config
-    from companion.train import make_policy
+    from companion.step import make_policy, perception_config
     from companion.weights import save_checkpoint
 
     obs_dim = perception_config(mission, 1.0).state_size

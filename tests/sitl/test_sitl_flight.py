@@ -238,8 +238,7 @@ def test_a_policy_that_tries_to_leave_never_leaves_the_fence_on_the_sitl(
 def test_learns_on_board_and_federates_while_flying_the_sitl(
     sitls: Callable[..., ArduSitl], tmp_path: Path
 ) -> None:
-    from companion.flight import perception_config
-    from companion.train import make_policy
+    from companion.step import make_policy, perception_config
     from fedserver.client import FedClient
     from fedserver.codec import save_file
     from fedserver.local import LocalServer
