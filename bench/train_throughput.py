@@ -12,6 +12,12 @@ this machine's copy bandwidth and prints the bound that follows from the bytes e
 agent-step must move (its decision, and 4/5 of an optimizer step).
 
     python bench/train_throughput.py [--agents 1 4 16 64] [--updates 3] [--json]
+
+``--baseline DIR`` measures instead this checkout's batched trainer against another
+checkout's (a ``git worktree`` of the commit before a change, say), interleaved, each run in
+a fresh process of its own (no per-agent loop). Rows get ``this``, ``baseline``,
+``of_baseline`` (best against best) and ``pair_ratio_median`` (the median ratio of
+back-to-back pairs).
 """
 
 from __future__ import annotations
@@ -19,9 +25,12 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
+import subprocess
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -88,6 +97,81 @@ def run(
     return steps / (time.perf_counter() - t0)
 
 
+def batched_rate(n: int, updates: int, with_env: bool) -> float:
+    """Agent-steps per second of this process's ``companion`` batched trainer, n agents."""
+    cfg = PPOConfig()
+    policy = ActorCritic(n, OBS_DIM, N_ACTIONS, HIDDEN, HIDDEN, seed=0)
+    learner = PPO(policy, cfg)
+    gen = torch.Generator().manual_seed(0)
+    act = functools.partial(policy.act, generator=gen)
+    env = _env(n) if with_env else None
+    return run(act, policy.values, learner.update, n, cfg, 20, updates, env)
+
+
+_CHILD = (
+    "import sys; root, here = sys.argv[1:3]; sys.path[:0] = [root, here]; "
+    "import torch; torch.set_num_threads(int(sys.argv[6])); import train_throughput as b; "
+    "print(b.batched_rate(int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == '1'))"
+)
+
+
+def rate_in_checkout(root: Path, n: int, updates: int, with_env: bool, threads: int) -> float:
+    """:func:`batched_rate` in a fresh process that imports ``companion`` from ``root``."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(root), str(Path(__file__).resolve().parent),
+         str(n), str(updates), "1" if with_env else "0", str(threads)],
+        check=True, capture_output=True, text=True, env=env, cwd=root,
+    )  # fmt: skip
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def compare(args: argparse.Namespace) -> int:
+    """This checkout's batched trainer against ``--baseline``'s, interleaved."""
+    here = Path(__file__).resolve().parent.parent
+    rows = []
+    for n in args.agents:
+        rates: dict[str, list[float]] = {"this": [], "baseline": []}
+        for _ in range(args.repeats):  # interleaved, so a burst of load hits both sides
+            for side, root in (("baseline", args.baseline), ("this", here)):
+                rates[side].append(
+                    rate_in_checkout(root, n, args.updates, args.with_env, args.threads)
+                )
+        best = {side: max(r) for side, r in rates.items()}
+        rows.append(
+            {
+                "agents": n,
+                "this": round(best["this"], 1),
+                "baseline": round(best["baseline"], 1),
+                "of_baseline": round(best["this"] / best["baseline"], 3),
+                # Each repeat's two runs are back to back: the median of their ratios
+                # holds up better than the best of each against load that comes and goes.
+                "pair_ratio_median": round(
+                    float(np.median(np.divide(rates["this"], rates["baseline"]))), 3
+                ),
+                "this_all": [round(r, 1) for r in rates["this"]],
+                "baseline_all": [round(r, 1) for r in rates["baseline"]],
+            }
+        )
+        if not args.json:
+            r = rows[-1]
+            print(
+                f"{n:>4} agents: this {r['this']:>8.1f}  baseline {r['baseline']:>8.1f}  "
+                f"({r['of_baseline']:.3f}x)",
+                flush=True,
+            )
+    result = {
+        "unit": "agent-steps/s",
+        "threads": args.threads,
+        "with_env": args.with_env,
+        "baseline": str(args.baseline),
+        "rows": rows,
+    }
+    if args.json:
+        print(json.dumps(result))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, nargs="+", default=[1, 4, 16, 64])
@@ -101,8 +185,16 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--with-env", action="store_true", help="step the real simulator too")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="DIR",
+        help="another checkout: its batched trainer against this one's (no per-agent loop)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.baseline is not None:
+        return compare(args)
     cfg = PPOConfig()
     horizon = 20
     bandwidth = copy_bandwidth()

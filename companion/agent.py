@@ -435,6 +435,8 @@ class Agent:
                     self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
                 self._move = None
                 self.learner.poll()
+                for diagnostics in self.learner.take_diagnostics():
+                    self._event("ppo_update", **diagnostics)
             if arrived:
                 arrived_ms = tel.time_boot_ms
                 self.arrived_position = _r(tel.pos_enu)

@@ -36,6 +36,7 @@ if TYPE_CHECKING:
     from companion.swarm_link import SwarmLink
 
 DEFAULT_MISSION = "paper_gas_search"
+TENSORBOARD_HELP = "also write TensorBoard events here (the 'tensorboard' extra)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -80,6 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
     _add_set(t)
     t.add_argument("--out", type=Path, required=True, help="output folder")
+    t.add_argument("--tensorboard", type=Path, metavar="DIR", help=TENSORBOARD_HELP)
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
 
@@ -190,6 +192,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--eval-episodes", type=int, default=50)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
+    d.add_argument("--tensorboard", type=Path, metavar="DIR", help=TENSORBOARD_HELP)
     d.set_defaults(func=_cmd_demo)
     _add_experiment(sub)
     return p
@@ -234,12 +237,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         out_dir=args.out,
         progress=not args.no_progress,
         federation=args.federation,
+        tensorboard=args.tensorboard,
     )
     print(
         f"trained {args.mode} on {mission.name}: {result.env_steps} agent-steps in "
         f"{result.wall_time_s:.1f} s, final average score {result.final_score_avg100:.2f}"
     )
-    print(f"episodes: {result.csv_path}\nmodel:    {result.model_path}")
+    print(f"episodes: {result.csv_path}\nupdates:  {result.csv_path.parent / 'updates.csv'}")
+    print(f"model:    {result.model_path}")
     return 0
 
 
@@ -490,7 +495,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"1/3 federated training on {mission.name} ({mission.swarm.n_uavs} UAVs, "
         f"{args.episodes} episodes, {mission.learning.state} state, safety rules {rules})"
     )
-    result = train(mission, mode="frl", episodes=args.episodes, seed=args.seed, out_dir=out)
+    result = train(
+        mission,
+        mode="frl",
+        episodes=args.episodes,
+        seed=args.seed,
+        out_dir=out,
+        tensorboard=args.tensorboard,
+    )
     print(
         f"    {result.env_steps} agent-steps in {result.wall_time_s:.0f} s -> {result.model_path}"
     )

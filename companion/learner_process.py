@@ -16,7 +16,9 @@ learner, and a guarded one still imports everything it imports). What crosses, a
   ``multiprocessing.connection.Connection``'s ``send_bytes`` (no pickle): the child's
   start-up (``["init", mission JSON, layout, obs_dim, seed, checkpoint]``), then
   ``["update", n, last_value]``, ``["load"]`` and ``["stop"]`` to the child, and
-  ``["updated", ms, diagnostics]`` or ``["error", traceback]`` back.
+  ``["updated", ms, diagnostics]`` or ``["error", traceback]`` back; ``diagnostics`` is
+  :meth:`companion.ppo.Diagnostics.of_model`'s record, CleanRL's names (``losses/approx_kl``
+  ...) and ``samples``.
 
 Who may touch the shared block: at most one update is out at a time. While it is out, the
 child owns the block (reads the rollout, writes the new parameters and the checkpoint, then
@@ -238,8 +240,8 @@ class LearnerProcess:
         _copy(self._pairs, to_shared=False)
 
     def reply(self, timeout: float = 0.0) -> tuple[float, dict[str, float]] | None:
-        """An update's answer, (ms, diagnostics), or None if none came within ``timeout``;
-        :class:`LearnerFailed` if the child raised or is gone."""
+        """An update's answer, (ms, diagnostics by CleanRL's names), or None if none came
+        within ``timeout``; :class:`LearnerFailed` if the child raised or is gone."""
         try:
             message = _recv(self._conn) if self._conn.poll(timeout) else None
         except (EOFError, OSError, ValueError):
@@ -323,13 +325,15 @@ def serve(conn: Connection, block: Any) -> None:
             adv, ret = compute_gae(
                 rewards, values, dones, np.array([last_value]), cfg.gamma, cfg.gae_lambda
             )
-            stats = ppo.update(per_model_batch(obs, actions, logprobs, values, adv, ret, valid))
+            diagnostics = ppo.update(
+                per_model_batch(obs, actions, logprobs, values, adv, ret, valid)
+            )
             ms = 1e3 * (time.perf_counter() - t0)
             _copy(pairs, to_shared=True)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 save_checkpoint(path, learn.get_weights(0), mission, obs_dim)
-            _send(conn, ["updated", ms, stats])
+            _send(conn, ["updated", ms, diagnostics.of_model(0)])
         else:
             raise ValueError(f"unknown learner message {message[0]!r}")
 

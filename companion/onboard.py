@@ -18,6 +18,7 @@ learning. Nothing here raises into the control loop.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from pathlib import Path
 
@@ -70,6 +71,7 @@ class OnboardLearner:
         self.global_version = 0
         self.updates = 0
         self.update_ms: list[float] = []
+        self._diagnostics: list[dict[str, float | None]] = []
         self.uploads = 0
         self.globals_adopted = 0
         self.failures = 0
@@ -179,6 +181,8 @@ class OnboardLearner:
         self.update_ms.append(ms)
         self.updates += 1
         log.debug("update %d: %.0f ms, %s", self.updates, ms, stats)
+        finite = {k: v if math.isfinite(v) else None for k, v in stats.items()}
+        self._diagnostics.append({"update": self.updates, "ms": round(ms, 1), **finite})
         if self._global_while_out:
             # The update started from the weights a global model has since replaced: its
             # result is dropped and the learner starts over from the global model.
@@ -196,6 +200,12 @@ class OnboardLearner:
             )
             self._experience = 0
             self.uploads += 1
+
+    def take_diagnostics(self) -> list[dict[str, float | None]]:
+        """The updates taken in since the last call, one record each for the flight log:
+        ``update``, ``ms``, ``samples`` and PPO's diagnostics by CleanRL's names (NaN as None)."""
+        taken, self._diagnostics = self._diagnostics, []
+        return taken
 
     def adopt_global(self, weights: NamedArrays, version: int) -> None:
         """Fly and learn from a global model from now on."""

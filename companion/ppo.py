@@ -1,9 +1,11 @@
 """PPO with the clipped objective, for many agents' stacked networks in one pass.
 
-Follows CleanRL's ``ppo.py`` (GAE with ``nextnonterminal``, diagnostics ``approx_kl``,
-``clipfrac``, ``explained_variance``) with two corrections over the paper's reference [42]:
-advantages never leak across an episode's end, and an episode cut off by the time limit
-bootstraps from the value of the state it was cut in (``truncation_values``).
+Follows CleanRL's ``ppo.py`` (GAE with ``nextnonterminal``; the diagnostics
+``losses/approx_kl``, ``losses/clipfrac``, ``losses/explained_variance`` and the losses,
+returned per model by :meth:`PPO.update` as :class:`Diagnostics`) with two corrections over
+the paper's reference [42]: advantages never leak across an episode's end, and an episode
+cut off by the time limit bootstraps from the value of the state it was cut in
+(``truncation_values``).
 
 Data is laid out per model: ``(m, B, ...)`` where m is the number of stacked models (agents
 in FRL, 1 for the centralized learner) and B the samples each model trains on. Samples a
@@ -17,6 +19,7 @@ that did not, which matters only in Adam's first thousand or so steps.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -71,6 +74,53 @@ class Batch(NamedTuple):
     advantages: torch.Tensor
     returns: torch.Tensor
     valid: torch.Tensor
+
+
+DIAGNOSTIC_NAMES = {
+    "policy_loss": "losses/policy_loss",
+    "value_loss": "losses/value_loss",
+    "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl",
+    "clipfrac": "losses/clipfrac",
+    "explained_variance": "losses/explained_variance",
+}
+""":class:`Diagnostics` field -> CleanRL's metric name (``charts/SPS`` is the trainer's)."""
+
+
+class Diagnostics(NamedTuple):
+    """What one :meth:`PPO.update` measured, per stacked model: every field is (m,).
+
+    Each loss and ratio statistic is the mean over every sample the model trained on, in
+    every epoch and minibatch (masked samples left out, as they are from the losses); NaN
+    for a model with no valid sample. ``explained_variance`` compares the rollout's values
+    with its returns, as CleanRL does (NaN where the returns do not vary).
+    """
+
+    policy_loss: np.ndarray
+    """The clipped surrogate, ``max(-A r, -A clip(r, 1-ε, 1+ε))``, as minimised."""
+    value_loss: np.ndarray
+    """``0.5 (V(s) - R)²``, before ``vf_coef``."""
+    entropy: np.ndarray
+    """The policy's entropy (nats)."""
+    approx_kl: np.ndarray
+    """KL(old || new) by CleanRL's estimator ``(r - 1) - log r``."""
+    clipfrac: np.ndarray
+    """Fraction of samples whose ratio r left ``[1-ε, 1+ε]``."""
+    explained_variance: np.ndarray
+    """``1 - Var(R - V) / Var(R)`` over the rollout's valid samples."""
+    samples: np.ndarray
+    """Valid samples of the rollout the model trained on (int; not counting epochs)."""
+
+    def named(self) -> Iterator[tuple[str, np.ndarray]]:
+        """(CleanRL name, (m,) values) of each diagnostic, ``samples`` left out."""
+        for field, name in DIAGNOSTIC_NAMES.items():
+            yield name, getattr(self, field)
+
+    def of_model(self, i: int) -> dict[str, float]:
+        """Model i's diagnostics by CleanRL name, and ``samples``: one JSON-ready record."""
+        out = {name: float(values[i]) for name, values in self.named()}
+        out["samples"] = int(self.samples[i])
+        return out
 
 
 def compute_gae(
@@ -212,6 +262,10 @@ def per_model_batch(
     )
 
 
+_STEP_STATS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")
+"""The :class:`Diagnostics` summed per sample in every minibatch step, in this order."""
+
+
 class PPO:
     """Clipped-objective PPO over the stacked networks of an :class:`ActorCritic`."""
 
@@ -229,21 +283,18 @@ class PPO:
         self.generator = torch.Generator().manual_seed(seed)
         self.n_updates = 0
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        """``epochs`` passes of minibatch steps over the batch; returns diagnostics."""
+    def update(self, batch: Batch) -> Diagnostics:
+        """``epochs`` passes of minibatch steps over the batch; returns its diagnostics."""
         cfg = self.cfg
         m, b = batch.actions.shape
         n_valid = batch.valid.sum(dim=1)  # (m,)
+        # Per model, sums over every sample trained on (all epochs and minibatches) of the
+        # per-sample statistics of _STEP_STATS, and in the last row the count of those
+        # samples: one small add per minibatch step, read once at the end.
+        sums = torch.zeros(len(_STEP_STATS) + 1, m)
         if int(n_valid.sum()) == 0:
-            return {}
+            return self._diagnostics(sums, batch, n_valid)
         n_minibatches = max(1, -(-b // cfg.minibatch_size))
-        stats: dict[str, list[float]] = {
-            "policy_loss": [],
-            "value_loss": [],
-            "entropy": [],
-            "approx_kl": [],
-            "clipfrac": [],
-        }
         rows = torch.arange(m).unsqueeze(1)
         # A model with no valid sample at all (its UAV arrived or crashed before this
         # horizon) is saved once and put back at the end, not around every step.
@@ -260,18 +311,33 @@ class PPO:
             for j in range(n_minibatches):
                 cols = order[:, j::n_minibatches]
                 mask = slot_valid[:, j::n_minibatches]
-                self._step(batch, rows, cols, mask, absent, stats)
+                self._step(batch, rows, cols, mask, absent, sums)
         if saved_absent is not None:
             self._restore_rows(absent, saved_absent)
         self.n_updates += 1
-        out = {k: float(np.mean(v)) for k, v in stats.items() if v}
-        valid = batch.valid
-        y, v = batch.returns[valid], batch.values[valid]
-        var_y = float(torch.var(y)) if y.numel() > 1 else 0.0
-        out["explained_variance"] = (
-            float("nan") if var_y == 0 else 1.0 - float(torch.var(y - v)) / var_y
+        return self._diagnostics(sums, batch, n_valid)
+
+    @staticmethod
+    def _diagnostics(sums: torch.Tensor, batch: Batch, n_valid: torch.Tensor) -> Diagnostics:
+        """Means of the summed statistics, and each model's explained variance."""
+        means = (sums[:-1] / sums[-1]).double().numpy()  # 0/0 -> NaN: a model never trained
+        valid = batch.valid.double()
+        count = valid.sum(dim=1)
+
+        def variance(x: torch.Tensor) -> torch.Tensor:
+            mean = (x * valid).sum(dim=1) / count
+            return (((x - mean.unsqueeze(1)) ** 2) * valid).sum(dim=1) / count
+
+        returns = batch.returns.double()
+        var_y = variance(returns)
+        explained = 1.0 - variance(returns - batch.values.double()) / var_y
+        explained = torch.where(var_y > 0, explained, torch.nan)
+        stats = dict(zip(_STEP_STATS, means, strict=True))
+        return Diagnostics(
+            **stats,
+            explained_variance=explained.numpy(),
+            samples=n_valid.numpy().astype(np.int64),
         )
-        return out
 
     def _step(
         self,
@@ -280,7 +346,7 @@ class PPO:
         cols: torch.Tensor,
         mask: torch.Tensor,
         absent: torch.Tensor,
-        stats: dict[str, list[float]],
+        sums: torch.Tensor,
     ) -> None:
         cfg = self.cfg
         maskf = mask.float()
@@ -323,13 +389,10 @@ class PPO:
         if saved is not None:
             self._restore_rows(idle_present, saved)
         with torch.no_grad():
-            n = float(count.sum())
-            stats["policy_loss"].append(float((pg * maskf).sum()) / n)
-            stats["value_loss"].append(float((v_loss * maskf).sum()) / n)
-            stats["entropy"].append(float((entropy * maskf).sum()) / n)
-            stats["approx_kl"].append(float((((ratio - 1) - log_ratio) * maskf).sum()) / n)
-            clipped = ((ratio - 1.0).abs() > cfg.clip_coef).float()
-            stats["clipfrac"].append(float((clipped * maskf).sum()) / n)
+            kl = (ratio - 1.0) - log_ratio  # CleanRL's approx_kl estimator, per sample
+            clipped = ((ratio - 1.0).abs() > cfg.clip_coef).to(maskf.dtype)
+            sums[:-1] += (torch.stack((pg, v_loss, entropy, kl, clipped)) * maskf).sum(dim=2)
+            sums[-1] += count
 
     def _save_rows(self, idle: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
         saved = []

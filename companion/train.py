@@ -15,7 +15,9 @@ duplicate sending to two server ports). Without losses and with every UAV taking
 both give the same models bit for bit.
 
 All UAVs fly in the same world at once, so they can collide with each other. Per-episode,
-per-agent metrics go to ``episodes.csv``; the final model to ``model.safetensors``.
+per-agent metrics go to ``episodes.csv``, each PPO update's diagnostics per UAV to
+``updates.csv`` (and TensorBoard, ``tensorboard=``: :mod:`companion.train_log`); the final
+model to ``model.safetensors``.
 """
 
 from __future__ import annotations
@@ -35,8 +37,9 @@ from tqdm import tqdm
 from companion.federation import HttpFederation
 from companion.flight import Flight
 from companion.policy import ActorCritic
-from companion.ppo import PPO, PPOConfig, RolloutBuffer
+from companion.ppo import PPO, Diagnostics, PPOConfig, RolloutBuffer
 from companion.step import arrival_value, learner_rewards, make_policy
+from companion.train_log import TrainingLog, require_tensorboard
 from companion.weights import model_nbytes, save_checkpoint
 from fedserver.channel import SimulatedChannel
 from missions import Mission
@@ -91,11 +94,15 @@ def train(
     out_dir: Path,
     progress: bool = True,
     federation: Federation = "channel",
+    tensorboard: Path | None = None,
 ) -> TrainResult:
-    """Train on the bundled simulator and write episodes.csv and model.safetensors.
+    """Train on the bundled simulator; write episodes.csv, updates.csv and model.safetensors.
 
     ``federation``: how FRL's rounds travel (module docstring); ignored by other modes.
+    ``tensorboard``: a folder for TensorBoard events too (the ``tensorboard`` extra).
     """
+    if tensorboard is not None:
+        require_tensorboard()  # a missing extra fails before anything is written
     torch.set_num_threads(mission.learning.torch_threads)
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = np.random.SeedSequence(seed).spawn(4)
@@ -138,6 +145,14 @@ def train(
             stack.enter_context(channel)
         writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         writer.writeheader()
+        log = stack.enter_context(
+            TrainingLog(out_dir / "updates.csv", n, shared=shared, tensorboard=tensorboard)
+        )
+
+        def log_update(diagnostics: Diagnostics) -> None:
+            sps = env_steps / max(time.perf_counter() - t0, 1e-9)  # CleanRL's charts/SPS
+            log.update(diagnostics, episode=episode, env_steps=env_steps, sps=sps)
+
         for episode in bar:
             if episode > 0:
                 obs = flight.start()
@@ -170,10 +185,12 @@ def train(
                 env_steps += int(valid.sum())
                 obs = out.obs
                 if not shared and buffer.full:
-                    learner.update(buffer.batch(policy.values(obs), cfg))
+                    log_update(learner.update(buffer.batch(policy.values(obs), cfg)))
                     buffer.reset()
             if shared:
-                bytes_up += _central_round(buffer, learner, cfg, obs_dim)
+                up, diagnostics = _central_round(buffer, learner, cfg, obs_dim)
+                bytes_up += up
+                log_update(diagnostics)
                 bytes_down += model_bytes
                 global_weights = policy.get_weights(0)
             elif channel is not None and (episode + 1) % mission.federation.round_period == 0:
@@ -184,6 +201,12 @@ def train(
                 bytes_down += down
                 experience[:] = 0
             _write_episode(writer, episode, flight, recent, bytes_up, bytes_down)
+            log.episode(
+                scores=flight.score,
+                success=flight.success(),
+                score_avg100=float(np.mean(recent)),
+                env_steps=env_steps,
+            )
             bar.set_postfix(score=f"{np.mean(recent):.2f}")
     if mode == "independent":
         global_weights = policy.get_weights(0)
@@ -224,15 +247,16 @@ def _central_round(
     learner: PPO,
     cfg: PPOConfig,
     obs_dim: int,
-) -> np.ndarray:
-    """Ship the flight's raw trajectories to the server and train the shared model there."""
+) -> tuple[np.ndarray, Diagnostics]:
+    """Ship the flight's raw trajectories to the server and train the shared model there:
+    the bytes each UAV sent, and the update's diagnostics."""
     # Raw data per step: the state, the action, the reward and the done flag, float32 each.
     steps_flown = buffer.valid[: buffer.pos].sum(axis=0).astype(np.int64)
     # Every trajectory of the flight has ended (arrival, crash or the time limit), so no
     # value past the last step is needed.
-    learner.update(buffer.batch(np.zeros(buffer.n_agents), cfg, n_models=1))
+    diagnostics = learner.update(buffer.batch(np.zeros(buffer.n_agents), cfg, n_models=1))
     buffer.reset()
-    return steps_flown * (obs_dim + 3) * 4
+    return steps_flown * (obs_dim + 3) * 4, diagnostics
 
 
 def _write_episode(
