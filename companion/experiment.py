@@ -177,8 +177,14 @@ def settings(name: str) -> list[Setting]:
 
 
 def _byzantine(strategy: str, attack: str, attackers: int) -> Setting:
-    """FRL with 5 UAVs, ``attackers`` of them sending ``attack`` updates (none: honest)."""
+    """FRL with 5 UAVs, ``attackers`` of them sending ``attack`` updates (none: honest).
+
+    The trimmed mean trims 20%: one of five from each end (the mission's 10% trims
+    floor(0.5) = none of five, which makes it the plain mean).
+    """
     overrides: list[tuple[str, Any]] = [("federation.strategy", strategy)]
+    if strategy == "trimmed_mean":
+        overrides.append(("federation.trim_ratio", 0.2))
     label = f"{strategy}-none"
     if attackers:
         overrides += [

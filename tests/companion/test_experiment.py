@@ -207,9 +207,11 @@ def test_byzantine_crosses_every_strategy_with_no_one_two_attackers():
     assert all(s.n_agents == 5 and s.mode == "frl" for s in specs)
     for strategy in BYZANTINE_STRATEGIES:
         mine = {s.label: dict(s.overrides) for s in specs if s.label.startswith(f"{strategy}-")}
-        assert mine[f"{strategy}-none"] == {"federation.strategy": strategy}
+        trim = {"federation.trim_ratio": 0.2} if strategy == "trimmed_mean" else {}
+        assert mine[f"{strategy}-none"] == {"federation.strategy": strategy, **trim}
         assert mine[f"{strategy}-scaled-a2"] == {
             "federation.strategy": strategy,
+            **trim,
             "federation.byzantine.attackers": 2,
             "federation.byzantine.attack": "scaled",
         }
