@@ -90,6 +90,9 @@ class FlyOptions:
     """Search time after takeoff; then the end action."""
     hold_s: float = 3.0
     """How long to hold at the source before the end action."""
+    clear_column_s: float = 10.0
+    """After the hold, at most this long to move aside from a neighbour below or above
+    (within ``safety.min_separation`` horizontally) before the end action anyway."""
     end: EndAction = "land"
     link_timeout_s: float = 3.0
     link_timeout_wall_s: float = 1.0
@@ -416,8 +419,16 @@ class Agent:
                 link.return_to_launch()
                 return self._seconds(arrived_ms, start_ms), "low_battery"
             if arrived_ms is not None:
-                self._command(np.zeros(3))
-                if (tel.time_boot_ms - arrived_ms) / 1000.0 >= opt.hold_s:
+                # Hold at the source, but never over or under another UAV: the end action
+                # (LAND) comes straight down, and ArduCopter descends faster above
+                # LAND_ALT_LOW, so two UAVs holding in one column met on the SITL swarm.
+                aside = self._clear_column(tel)
+                self._command(aside)
+                held_s = (tel.time_boot_ms - arrived_ms) / 1000.0
+                clear = not aside.any()
+                if held_s >= opt.hold_s and (clear or held_s >= opt.hold_s + opt.clear_column_s):
+                    if not clear:
+                        self._intervene("column_not_clear", "a neighbour is still below or above")
                     return self._seconds(arrived_ms, start_ms), "arrived"
                 continue
             if elapsed_s >= opt.time_limit_s:
@@ -561,6 +572,32 @@ class Agent:
         action, gas_before = move
         r = reward(np.array([action]), gas_before, collided, np.zeros(1, bool), self.cfg)
         return float(r[0]), bool(collided[0])
+
+    def _clear_column(self, tel: Telemetry) -> np.ndarray:
+        """(3,) a horizontal velocity away from every neighbour closer than
+        ``safety.min_separation`` horizontally (above or below: the landing column), at
+        half the mission's speed; zeros when the column is clear."""
+        neighbours = tel.neighbours
+        if self.swarm is not None:
+            neighbours = np.vstack([neighbours, self.swarm.neighbours()[0]])
+        if tel.pos_enu is None or neighbours.shape[0] == 0:
+            return np.zeros(3)
+        offsets = tel.pos_enu[None, :2] - neighbours[:, :2]
+        dist = np.linalg.norm(offsets, axis=1)
+        close = dist < self.mission.safety.min_separation
+        if not close.any():
+            return np.zeros(3)
+        # Away from each close neighbour, the closest the most; exactly above: east.
+        unit = np.where(
+            dist[close, None] > 1e-6,
+            offsets[close] / np.maximum(dist[close, None], 1e-6),
+            np.array([1.0, 0.0]),
+        )
+        away = (unit * (self.mission.safety.min_separation - dist[close, None])).sum(axis=0)
+        norm = float(np.linalg.norm(away))
+        if norm < 1e-9:
+            away, norm = np.array([1.0, 0.0]), 1.0
+        return np.array([*(away / norm * 0.5 * self.mission.episode.speed), 0.0])
 
     def swarm_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """This vehicle's position and its intended velocity, for the other companions:

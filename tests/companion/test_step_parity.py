@@ -12,7 +12,7 @@ batch of four in another order than a batch of one)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -195,3 +195,38 @@ def test_a_move_that_collides_is_paid_the_collision_penalty_in_place_of_its_rewa
     assert collided and not not_collided
     assert hit == mission.learning.collision_reward
     assert fine != hit and abs(fine) <= 1.0
+
+
+def test_an_arrived_uav_moves_out_of_a_neighbours_landing_column() -> None:
+    """LAND comes straight down: an arrived UAV with a neighbour within min_separation
+    horizontally, above or below it, moves aside before its end action."""
+    mission = load_mission("quick", RULES)
+    link = MavlinkLink("udpin:127.0.0.1:0", mission)
+    try:
+        agent = Agent(link, mission, FlyOptions(decision_period_s=1.0))
+        step = Recorded(
+            positions=np.array([[10.0, 0.0, 10.0], [10.5, 0.0, 4.0]]),  # one below, 0.5 m east
+            velocities=np.zeros((2, 3)),
+            gas=np.ones((2, agent.cfg.n_sensors)),
+            nearest_offset=np.zeros((2, 3)),
+            nearest_clearance=np.full(2, np.inf),
+            obs=np.zeros((2, 1)),
+            live=np.ones(2, bool),
+            crashed=np.zeros(2, bool),
+            wanted=np.zeros(2, int),
+            intended=np.zeros(2, int),
+            flown=np.zeros(2, int),
+            rewards=np.zeros(2),
+            learner=np.zeros(2),
+            arrived_now=np.zeros(2, bool),
+        )
+        below = agent._clear_column(telemetry(step, 0, mission.episode.speed))
+        far = step.positions.copy()
+        far[1, 0] = 13.0
+        clear = agent._clear_column(telemetry(replace(step, positions=far), 0, 2.0))
+    finally:
+        link.close()
+
+    assert below[0] < 0 and below[1] == 0 and below[2] == 0  # west, away from it
+    assert np.linalg.norm(below) == pytest.approx(0.5 * mission.episode.speed)
+    np.testing.assert_array_equal(clear, np.zeros(3))
