@@ -46,6 +46,7 @@ from pymavlink import mavutil
 
 from missions import Mission
 from swarm_common.geodesy import GeodeticFrame
+from swarm_common.mission import MissionItem, mission_item
 from swarm_common.payload import PayloadDecoder
 
 Flavour = Literal["px4", "ardupilot"]
@@ -210,25 +211,6 @@ class Telemetry:
     prearm_ok: bool | None = None
     """The autopilot's pre-arm checks pass (SYS_STATUS bit ``PREARM_CHECK``); None when it
     does not report them (no SYS_STATUS yet, or the bit not present)."""
-
-
-@dataclass(frozen=True)
-class MissionItem:
-    """One item of a mission, fence or rally list as MISSION_ITEM_INT carries it (no seq)."""
-
-    command: int
-    """MAV_CMD (5001: an inclusion polygon's vertex)."""
-    frame: int
-    """MAV_FRAME (0: MAV_FRAME_GLOBAL)."""
-    param1: float = 0.0
-    param2: float = 0.0
-    param3: float = 0.0
-    param4: float = 0.0
-    x: int = 0
-    """Latitude * 1e7 for a global frame."""
-    y: int = 0
-    """Longitude * 1e7."""
-    z: float = 0.0
 
 
 def clock_rate(points: list[tuple[float, int]]) -> float:
@@ -754,7 +736,7 @@ class MavlinkLink(LinkState):
                         self._send, "mission_request_int_send", sys, 1, seq, mission_type
                     ),
                 )
-                items.append(_mission_item(msg))
+                items.append(mission_item(msg))
             self._send("mission_ack_send", sys, 1, MAV.MAV_MISSION_ACCEPTED, mission_type)
             return items
         finally:
@@ -914,22 +896,3 @@ def _mission_result(result: int) -> str:
     """MAV_MISSION_RESULT's name (``MAV_MISSION_INVALID_PARAM1``) or its number."""
     entry = MAV.enums["MAV_MISSION_RESULT"].get(result)
     return f"{entry.name} ({result})" if entry is not None else f"MAV_MISSION_RESULT {result}"
-
-
-def _mission_item(msg: Any) -> MissionItem:
-    """A received MISSION_ITEM_INT (or float MISSION_ITEM) as a ``MissionItem``."""
-    if msg.get_type() == "MISSION_ITEM":
-        x, y = round(msg.x * 1e7), round(msg.y * 1e7)
-    else:
-        x, y = int(msg.x), int(msg.y)
-    return MissionItem(
-        command=int(msg.command),
-        frame=int(msg.frame),
-        param1=float(msg.param1),
-        param2=float(msg.param2),
-        param3=float(msg.param3),
-        param4=float(msg.param4),
-        x=x,
-        y=y,
-        z=float(msg.z),
-    )

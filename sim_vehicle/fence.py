@@ -47,8 +47,8 @@ import numpy as np
 import pymap3d  # type: ignore[import-untyped]  # ships no type hints
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim_vehicle.mission_protocol import MissionItem
 from swarm_common.arrays import FloatArray
+from swarm_common.mission import MissionItem
 
 __all__ = [
     "ALT_MAX",

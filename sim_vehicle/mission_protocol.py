@@ -25,6 +25,8 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarm_common.mission import MissionItem, mission_item
+
 __all__ = ["MAX_ITEMS", "MISSION_MESSAGES", "MissionItem", "MissionStore"]
 
 MAV = mavlink
@@ -47,21 +49,6 @@ MAX_ITEMS = 700
 """Items per mission type; a larger MISSION_COUNT is answered MAV_MISSION_NO_SPACE."""
 
 _TYPES = (MAV.MAV_MISSION_TYPE_MISSION, MAV.MAV_MISSION_TYPE_FENCE, MAV.MAV_MISSION_TYPE_RALLY)
-
-
-@dataclass(frozen=True)
-class MissionItem:
-    """One stored item: MISSION_ITEM_INT's fields without its seq (x, y: lat, lon * 1e7)."""
-
-    command: int
-    frame: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
 
 
 @dataclass
@@ -134,7 +121,7 @@ class MissionStore:
         if seq > expected:
             self._upload = None
             return [self._ack(peer, MAV.MAV_MISSION_INVALID_SEQUENCE, mission_type)]
-        up.items.append(_stored(msg))
+        up.items.append(mission_item(msg))
         if len(up.items) < up.count:
             return [self._request(peer, len(up.items), mission_type)]
         self._upload = None
@@ -177,22 +164,3 @@ class MissionStore:
 
     def _ack(self, peer: tuple[int, int], result: int, mission_type: int) -> Message:
         return self.mav.mission_ack_encode(*peer, result, mission_type)
-
-
-def _stored(msg: Message) -> MissionItem:
-    """A received MISSION_ITEM_INT or MISSION_ITEM as a stored item (lat/lon * 1e7)."""
-    if msg.get_type() == "MISSION_ITEM":
-        x, y = round(msg.x * 1e7), round(msg.y * 1e7)
-    else:
-        x, y = int(msg.x), int(msg.y)
-    return MissionItem(
-        command=int(msg.command),
-        frame=int(msg.frame),
-        param1=float(msg.param1),
-        param2=float(msg.param2),
-        param3=float(msg.param3),
-        param4=float(msg.param4),
-        x=x,
-        y=y,
-        z=float(msg.z),
-    )

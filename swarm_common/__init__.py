@@ -9,5 +9,6 @@ simulator code to fly. numpy, pymap3d, pymavlink and ``missions`` only (never to
 - ``plume``: gas concentration fields (isotropic, Gaussian) and the arrival level.
 - ``sensors``: gas-sensor layouts on the body and their noise, which the simulated vehicle
   and the companion's virtual gas sensor both sample.
+- ``mission``: a MAVLink mission item (the autopilot's fence travels as one) and its reader.
 - ``arrays``: the array aliases and shape checks those modules share.
 """
