@@ -95,6 +95,7 @@ from companion.link import (
 )
 from missions import Mission
 from swarm_common.geodesy import GeodeticFrame
+from swarm_common.mission import mission_item
 from swarm_common.payload import PayloadDecoder
 
 __all__ = ["MavsdkLink", "flight_mode_name"]
@@ -850,20 +851,7 @@ class MavsdkLink(LinkState):
     def download_fence(self) -> list[MissionItem]:
         """The fence the autopilot holds (mission_raw ``download_geofence``)."""
         raw = self._call("download_geofence", self._mission().download_geofence())
-        return [
-            MissionItem(
-                command=int(r.command),
-                frame=int(r.frame),
-                param1=float(r.param1),
-                param2=float(r.param2),
-                param3=float(r.param3),
-                param4=float(r.param4),
-                x=int(r.x),
-                y=int(r.y),
-                z=float(r.z),
-            )
-            for r in raw
-        ]
+        return [mission_item(r) for r in raw]
 
     def _mission(self) -> Any:
         """The mission_raw plugin, made on first use."""

@@ -35,8 +35,10 @@ class MissionItem:
 
 def mission_item(msg: Any) -> MissionItem:
     """A received pymavlink MISSION_ITEM_INT, or float MISSION_ITEM (lat/lon in degrees), as
-    a ``MissionItem`` (lat/lon * 1e7)."""
-    if msg.get_type() == "MISSION_ITEM":
+    a ``MissionItem`` (lat/lon * 1e7); any object with MISSION_ITEM_INT's fields (MAVSDK's
+    ``mission_raw.MissionItem``) reads as a MISSION_ITEM_INT."""
+    get_type = getattr(msg, "get_type", None)
+    if get_type is not None and get_type() == "MISSION_ITEM":
         x, y = round(msg.x * 1e7), round(msg.y * 1e7)
     else:
         x, y = int(msg.x), int(msg.y)
