@@ -57,13 +57,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from companion.agent import Agent, FlyOptions
-from companion.link import MavlinkLink
-from companion.onboard import OnboardLearner
-from companion.policy import ActorCritic
-from companion.ppo import PPO, PPOConfig, RolloutBuffer
-from companion.step import make_policy
-from companion.weights import load_checkpoint
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, PPOConfig, RolloutBuffer
+from companion.core.step import make_policy
+from companion.core.weights import load_checkpoint
+from companion.onboard.agent import Agent, FlyOptions
+from companion.onboard.learner import OnboardLearner
+from companion.onboard.link import MavlinkLink
 from missions import Mission, load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 

@@ -35,9 +35,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from companion.policy import ActorCritic
-from companion.ppo import PPO, PPOConfig, RolloutBuffer
-from companion.ppo_reference import PerAgentLoop
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, PPOConfig, RolloutBuffer
+from companion.offline.ppo_reference import PerAgentLoop
 
 OBS_DIM, N_ACTIONS, HIDDEN = 16, 27, (256, 256, 256)
 # Bytes one optimizer step moves per float32 weight: the forward pass reads it (4); backward
@@ -273,7 +273,7 @@ def main() -> int:
 
 
 def _env(n: int) -> Callable[[np.ndarray], None]:
-    from companion.actions import velocity_setpoints
+    from companion.core.actions import velocity_setpoints
     from missions import load_mission
     from sim_vehicle import Swarm
 

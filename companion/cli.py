@@ -16,7 +16,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from companion.evaluate import (
+from companion.core.step import load_policy, make_policy
+from companion.core.weights import CheckpointError
+from companion.offline.evaluate import (
     EvalResult,
     PolicyFn,
     evaluate,
@@ -24,16 +26,14 @@ from companion.evaluate import (
     model_policy,
     random_policy,
 )
-from companion.link import LinkError
-from companion.plots import plot_final_positions, plot_scores
-from companion.step import load_policy, make_policy
-from companion.train import train
-from companion.weights import CheckpointError
+from companion.offline.plots import plot_final_positions, plot_scores
+from companion.offline.train import train
+from companion.onboard.link import LinkError
 from missions import Mission, MissionError, load_mission, parse_overrides
 
 if TYPE_CHECKING:
-    from companion.link import VehicleLink
-    from companion.swarm_link import SwarmLink
+    from companion.onboard.link import VehicleLink
+    from companion.onboard.swarm_link import SwarmLink
 
 DEFAULT_MISSION = "paper_gas_search"
 TENSORBOARD_HELP = "also write TensorBoard events here (the 'tensorboard' extra)"
@@ -357,7 +357,7 @@ class _ProgressLine:
 
 def _swarm_link(args: argparse.Namespace, link: VehicleLink, mission: Mission) -> SwarmLink:
     """The position sharing of ``--swarm-listen``/``--swarm-peer``, under the vehicle's id."""
-    from companion.swarm_link import SwarmLink
+    from companion.onboard.swarm_link import SwarmLink
     from swarm_common.geodesy import GeodeticFrame
 
     for url in (args.swarm_listen, *args.swarm_peer):
@@ -369,8 +369,8 @@ def _swarm_link(args: argparse.Namespace, link: VehicleLink, mission: Mission) -
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from companion.agent import Agent, FlyOptions
-    from companion.link import MavlinkLink
+    from companion.onboard.agent import Agent, FlyOptions
+    from companion.onboard.link import MavlinkLink
 
     if not args.setpoint_rate >= 5.0:
         raise ValueError(f"--setpoint-rate must be at least 5 Hz, got {args.setpoint_rate}")
@@ -387,7 +387,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     if resume is not None or args.model is not None:
         policy, mission = load_policy(resume or args.model, mission)
     elif args.learn:
-        from companion.step import perception_config
+        from companion.core.step import perception_config
 
         obs_dim = perception_config(mission, arrival_concentration=1.0).state_size
         policy = make_policy(mission, 1, obs_dim, seed=0)
@@ -409,7 +409,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     if args.link == "mavsdk":
         if args.signing_key is not None:
             raise ValueError("--link mavsdk cannot sign: MAVSDK has no MAVLink signing")
-        from companion.link_mavsdk import MavsdkLink
+        from companion.onboard.link_mavsdk import MavsdkLink
 
         link = MavsdkLink(args.connect, mission)
     else:
@@ -424,7 +424,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         raise ValueError("--swarm-peer needs --swarm-listen (where the peers send theirs)")
     try:
         if args.learn:
-            from companion.onboard import OnboardLearner
+            from companion.onboard.learner import OnboardLearner
 
             assert policy is not None
             if args.fedserver:
@@ -442,7 +442,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             swarm = _swarm_link(args, link, mission)
         virtual = None
         if args.gas == "virtual":
-            from companion.virtual_gas import VirtualGas
+            from companion.onboard.virtual_gas import VirtualGas
 
             virtual = VirtualGas(mission, np.random.default_rng(0))
         agent = Agent(
@@ -577,7 +577,7 @@ def _add_experiment(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from companion.experiment import SweepOptions, default_workers, run_experiments
+    from companion.offline.experiment import SweepOptions, default_workers, run_experiments
 
     opts = SweepOptions(
         out=args.out,

@@ -9,11 +9,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 ONBOARD_MODULES = (
-    "companion.agent",
-    "companion.link",
-    "companion.link_mavsdk",
-    "companion.virtual_gas",
-    "companion.swarm_link",
+    "companion.onboard.agent",
+    "companion.onboard.link",
+    "companion.onboard.link_mavsdk",
+    "companion.onboard.virtual_gas",
+    "companion.onboard.swarm_link",
 )
 """What a companion computer imports to fly (issue 14: it needs no simulator code)."""
 

@@ -1,4 +1,4 @@
-"""The autopilot's own geofence, written by the companion (companion.autopilot_fence).
+"""The autopilot's own geofence, written by the companion (companion.onboard.autopilot_fence).
 
 The pure part (mission -> polygon, altitudes, parameters; read-back comparison) runs
 without sockets. The rest is the real thing: both links (pymavlink and MAVSDK) upload the
@@ -24,16 +24,16 @@ import numpy as np
 import pytest
 from test_fly import Sim, fly
 
-from companion.actions import DIRECTIONS
-from companion.autopilot_fence import (
+from companion.core.actions import DIRECTIONS
+from companion.core.step import make_policy, perception_config
+from companion.core.weights import save_checkpoint
+from companion.onboard.autopilot_fence import (
     ACTION_CODES,
     autopilot_fence,
     fence_differences,
     install_autopilot_fence,
 )
-from companion.link import LinkError, MavlinkLink, MissionItem
-from companion.step import make_policy, perception_config
-from companion.weights import save_checkpoint
+from companion.onboard.link import LinkError, MavlinkLink, MissionItem
 from missions import Mission, load_mission
 from sim_vehicle.autopilot import REAL32
 from swarm_common.geodesy import GeodeticFrame
@@ -128,7 +128,7 @@ def test_every_difference_in_the_read_back_is_named() -> None:
 def open_link(sim: Sim, backend: str) -> Any:
     if backend == "mavsdk":
         pytest.importorskip("mavsdk.asyncio", reason="needs MAVSDK-Python 4.x")
-        from companion.link_mavsdk import MavsdkLink
+        from companion.onboard.link_mavsdk import MavsdkLink
 
         url = (
             f"udpin://127.0.0.1:{sim.ports.udp_client(0)}"

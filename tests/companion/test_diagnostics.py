@@ -15,12 +15,12 @@ import pytest
 import torch
 
 from companion.cli import main
-from companion.learner_process import LearnerProcess
-from companion.policy import ActorCritic
-from companion.ppo import DIAGNOSTIC_NAMES, PPO, Batch, Diagnostics, PPOConfig, RolloutBuffer
-from companion.ppo_reference import PerAgentLoop
-from companion.train import train
-from companion.train_log import SHARED_MODEL, UPDATE_FIELDS
+from companion.core.policy import ActorCritic
+from companion.core.ppo import DIAGNOSTIC_NAMES, PPO, Batch, Diagnostics, PPOConfig, RolloutBuffer
+from companion.offline.ppo_reference import PerAgentLoop
+from companion.offline.train import train
+from companion.offline.train_log import SHARED_MODEL, UPDATE_FIELDS
+from companion.onboard.learner_process import LearnerProcess
 from missions import load_mission
 
 SMALL = {"learning.actor_hidden": [32, 32], "learning.critic_hidden": [32, 32]}

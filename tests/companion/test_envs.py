@@ -7,10 +7,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
-from companion.actions import N_ACTIONS, best_direction
-from companion.envs import ENV_ID, GasSearchEnv, GasSearchParallelEnv
-from companion.flight import Flight
-from companion.perception import sensed_gradient
+from companion.core.actions import N_ACTIONS, best_direction
+from companion.core.perception import sensed_gradient
+from companion.offline.envs import ENV_ID, GasSearchEnv, GasSearchParallelEnv
+from companion.offline.flight import Flight
 from missions import load_mission
 from sim_vehicle import Swarm
 
@@ -60,7 +60,7 @@ def test_gymnasium_check_env_passes_without_warnings():
     check_env(GasSearchEnv(EXTENDED), skip_render_check=True)
 
     assert isinstance(
-        gymnasium.make("companion.envs:" + ENV_ID, mission="quick").unwrapped, GasSearchEnv
+        gymnasium.make("companion.offline.envs:" + ENV_ID, mission="quick").unwrapped, GasSearchEnv
     )
 
 

@@ -7,8 +7,8 @@ import sys
 import pytest
 
 from companion.cli import main
-from companion.experiment import EVAL_NOISES, EVAL_POLICIES, EXPERIMENTS, settings
-from companion.train import CSV_FIELDS
+from companion.offline.experiment import EVAL_NOISES, EVAL_POLICIES, EXPERIMENTS, settings
+from companion.offline.train import CSV_FIELDS
 
 TINY = [
     "--mission",
@@ -149,7 +149,7 @@ def test_several_names_in_one_call(tmp_path):
 
 
 def test_a_failing_run_does_not_stop_the_sweep(tmp_path, monkeypatch, capsys):
-    import companion.experiment as experiment
+    import companion.offline.experiment as experiment
 
     real_train = experiment.train
 
@@ -198,7 +198,7 @@ def test_reevaluate_flies_the_evaluation_again_from_the_saved_models(sweep, caps
 
 
 def test_byzantine_crosses_every_strategy_with_no_one_two_attackers():
-    from companion.experiment import BYZANTINE_ATTACKS, BYZANTINE_STRATEGIES, NAMES
+    from companion.offline.experiment import BYZANTINE_ATTACKS, BYZANTINE_STRATEGIES, NAMES
 
     specs = settings("byzantine")
 
@@ -218,7 +218,7 @@ def test_byzantine_crosses_every_strategy_with_no_one_two_attackers():
 
 
 def test_byzantine_runs_end_to_end(tmp_path):
-    from companion.experiment import SweepOptions, execute_all, plan, write_outputs
+    from companion.offline.experiment import SweepOptions, execute_all, plan, write_outputs
 
     opts = SweepOptions(
         out=tmp_path, seeds=1, episodes=2, mission="quick", progress=False,

@@ -20,10 +20,10 @@ import pytest
 import torch
 from pymavlink import mavutil
 
-from companion.agent import Agent, FlyOptions
 from companion.cli import main
-from companion.link import MavlinkLink
-from companion.step import make_policy
+from companion.core.step import make_policy
+from companion.onboard.agent import Agent, FlyOptions
+from companion.onboard.link import MavlinkLink
 from fedserver.client import FedClient
 from fedserver.codec import save_file
 from fedserver.local import LocalServer
@@ -154,7 +154,7 @@ def run_agent(sim: Sim, policy: Any, seconds: float, **opts: Any) -> tuple[Agent
 
 def leave_flights(flavour: str, directions: list[np.ndarray], seed: int) -> list[float]:
     """Fly a leaving policy once per direction (each from a new map); fence excursions."""
-    from companion.actions import DIRECTIONS
+    from companion.core.actions import DIRECTIONS
 
     crossings = []
     for i, direction in enumerate(directions):
@@ -240,7 +240,7 @@ class GroundStation:
 
 
 def test_operator_override_stops_the_commanding_for_good(sim: Sim) -> None:
-    from companion.actions import DIRECTIONS
+    from companion.core.actions import DIRECTIONS
 
     east = int(np.argmax(DIRECTIONS @ np.array([1.0, 0.0, 0.0])))
     agent, summary, thread = start_agent(sim, Leaver(east), seconds=15.0)
@@ -311,7 +311,7 @@ def test_a_policy_giving_nan_makes_the_vehicle_hold(sim: Sim) -> None:
 def test_learns_on_board_and_federates_with_a_real_server(tmp_path: Path) -> None:
     mission = load_mission("quick", RULES)
     sim = Sim("px4", mission=mission)
-    from companion.step import perception_config
+    from companion.core.step import perception_config
 
     obs_dim = perception_config(mission, 1.0).state_size
     init = tmp_path / "init.safetensors"
@@ -400,7 +400,7 @@ def test_low_battery_returns_to_launch(sim: Sim) -> None:
 
 @pytest.mark.parametrize("heading", [(1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)])
 def test_a_polygon_area_is_fenced_by_its_edges_not_its_box(heading: tuple[float, ...]) -> None:
-    from companion.actions import DIRECTIONS
+    from companion.core.actions import DIRECTIONS
 
     # A house shape: the roof's slanted edges cut the bounding box's top corners.
     house = [[-28.0, -28.0], [28.0, -28.0], [28.0, 8.0], [0.0, 28.0], [-28.0, 8.0]]

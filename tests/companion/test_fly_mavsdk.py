@@ -1,6 +1,6 @@
-"""The live companion through MAVSDK (``companion.link_mavsdk.MavsdkLink``), both flavours.
+"""The live companion through MAVSDK (``companion.onboard.link_mavsdk.MavsdkLink``), both flavours.
 
-The same ``companion.agent.Agent`` as over pymavlink, driving sim_vehicle's MAVLink vehicle
+The same ``companion.onboard.agent.Agent`` as over pymavlink, driving sim_vehicle's MAVLink vehicle
 on loopback (in this process, on its own thread, at a speedup) through MAVSDK-Python 4.x:
 PX4 style over ``udpin://`` (the vehicle sends to MAVSDK), ArduPilot style over
 ``tcpout://`` (MAVSDK is a TCP client of the vehicle). Truth (where the source is, where
@@ -23,10 +23,10 @@ import torch
 
 pytest.importorskip("mavsdk.asyncio", reason="needs MAVSDK-Python 4.x (native binding)")
 
-from companion.actions import DIRECTIONS
-from companion.agent import Agent, FlyOptions
-from companion.link import Telemetry
-from companion.link_mavsdk import MavsdkLink, _Raw, flight_mode_name
+from companion.core.actions import DIRECTIONS
+from companion.onboard.agent import Agent, FlyOptions
+from companion.onboard.link import Telemetry
+from companion.onboard.link_mavsdk import MavsdkLink, _Raw, flight_mode_name
 from missions import Mission, load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
@@ -310,7 +310,7 @@ def test_a_mavlink_direct_message_reads_as_the_payload_decoder_wants() -> None:
 
 
 def test_no_autopilot_is_a_link_error() -> None:
-    from companion.link import LinkError
+    from companion.onboard.link import LinkError
 
     port = free_base(1, 1)
     link = MavsdkLink(f"udpin://127.0.0.1:{port}", load_mission("quick"))
@@ -326,7 +326,7 @@ def test_no_autopilot_is_a_link_error() -> None:
 def test_without_raw_messages_it_flies_on_virtual_gas_and_the_given_speedup() -> None:
     # MAVSDK's plugins only (no MavlinkDirect): no gas on the link and no vehicle clock, so
     # the agent's virtual gas sensor and the speedup the caller states.
-    from companion.virtual_gas import VirtualGas
+    from companion.onboard.virtual_gas import VirtualGas
 
     fixed = {**RULES, "world.sources": [{"position": [12.0, -8.0], "height": 12.0}]}
     sim = Sim("px4")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.ppo import compute_gae
+from companion.core.ppo import compute_gae
 
 
 def hand_gae(rewards, values, dones, last_value, gamma, lam, trunc=None):

@@ -1,4 +1,4 @@
-"""The companion's geofence as pure functions (``companion.geofence``), without sockets."""
+"""The companion's geofence as pure functions (``companion.core.geofence``), without sockets."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.geofence import Geofence, edges, nearest_edge, ray_to_edges, stoppable
+from companion.core.geofence import Geofence, edges, nearest_edge, ray_to_edges, stoppable
 from missions import load_mission
 
 DIAMOND = {"area.polygon": [[0.0, -30.0], [30.0, 0.0], [0.0, 30.0], [-30.0, 0.0]]}

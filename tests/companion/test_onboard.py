@@ -1,6 +1,6 @@
 """The on-board learner through its public interface, with its real learner process.
 
-Each test starts the real child (``python -m companion.learner_process``); a short horizon
+Each test starts the real child (``python -m companion.onboard.learner_process``); a short horizon
 keeps every update small. Process checks read /proc (Linux).
 """
 
@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 import torch
 
-from companion.onboard import OnboardLearner
-from companion.policy import ActorCritic
-from companion.step import make_policy, perception_config
-from companion.weights import load_checkpoint
+from companion.core.policy import ActorCritic
+from companion.core.step import make_policy, perception_config
+from companion.core.weights import load_checkpoint
+from companion.onboard.learner import OnboardLearner
 from fedserver.weights import NamedArrays
 from missions import Mission, load_mission
 
@@ -178,7 +178,7 @@ def test_a_killed_learner_is_reported_restarted_and_the_flight_goes_on(
 
     _fly(learner, HORIZON, rng)  # an update is out when the learner dies
     os.kill(first, signal.SIGKILL)
-    with caplog.at_level(logging.ERROR, logger="companion.onboard"):
+    with caplog.at_level(logging.ERROR, logger="companion.onboard.learner"):
         _poll_until(learner, lambda: learner.failures == 1)
     second = learner.pid
     _fly(learner, HORIZON, rng)
@@ -207,7 +207,7 @@ def test_a_learner_that_raises_is_reported_and_learning_stops_without_ending_the
     learners.append(learner)
     rng = np.random.default_rng(6)
 
-    with caplog.at_level(logging.ERROR, logger="companion.onboard"):
+    with caplog.at_level(logging.ERROR, logger="companion.onboard.learner"):
         _fly(learner, HORIZON, rng)
         _poll_until(learner, lambda: learner.failures == 1)
         _fly(learner, 3 * HORIZON, rng)  # flying on, learning stopped
@@ -223,9 +223,9 @@ PARENT = textwrap.dedent(
     """
     import sys, time, torch
     torch.set_num_threads(1)
-    from companion.step import perception_config
-    from companion.onboard import OnboardLearner
-    from companion.step import make_policy
+    from companion.core.step import perception_config
+    from companion.onboard.learner import OnboardLearner
+    from companion.core.step import make_policy
     from missions import load_mission
 
     mission = load_mission("quick")

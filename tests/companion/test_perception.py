@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from companion.actions import DIRECTIONS, N_ACTIONS, STAY, best_direction, velocity_setpoints
-from companion.perception import (
+from companion.core.actions import DIRECTIONS, N_ACTIONS, STAY, best_direction, velocity_setpoints
+from companion.core.perception import (
     PerceptionConfig,
     build_state,
     gas_state,

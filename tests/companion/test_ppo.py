@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from companion.policy import ActorCritic
-from companion.ppo import PPO, Batch, PPOConfig, RolloutBuffer
-from companion.ppo_reference import PerAgentLoop
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, Batch, PPOConfig, RolloutBuffer
+from companion.offline.ppo_reference import PerAgentLoop
 
 
 def random_batch(m, b, d, rng, valid=None):

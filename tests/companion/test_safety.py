@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from companion.actions import DIRECTIONS, STAY, best_direction
-from companion.safety import obstacle_filter, predicted_paths, separation_filter
+from companion.core.actions import DIRECTIONS, STAY, best_direction
+from companion.core.safety import obstacle_filter, predicted_paths, separation_filter
 
 EAST = int(best_direction(np.array([[1.0, 0, 0]]))[0])
 WEST = int(best_direction(np.array([[-1.0, 0, 0]]))[0])
@@ -55,7 +55,7 @@ def test_obstacle_rule_counts_momentum_toward_a_tower():
 
 
 def test_predicted_paths_follow_the_point_mass():
-    from companion.actions import velocity_setpoints
+    from companion.core.actions import velocity_setpoints
     from missions import load_mission
     from sim_vehicle import Swarm
 

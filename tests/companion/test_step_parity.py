@@ -1,7 +1,7 @@
 """One decision step for training and flight: an offline trajectory replayed through the live
 agent gives the same states, actions flown and rewards.
 
-The offline episode (``companion.flight.Flight``, the trainer's and the evaluator's) flies a
+The offline episode (``companion.offline.flight.Flight``, the trainer's and the evaluator's) flies a
 swarm of four, started 3 m apart, with the safety rules on; every step's readings are
 recorded. Then each UAV's readings, with the other UAVs as the neighbours its payload would
 report (each on the move it is on), go through the live agent's own methods
@@ -17,11 +17,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
-from companion.actions import STAY, velocity_setpoints
-from companion.agent import Agent, FlyOptions, LiveReadings
-from companion.flight import Flight
-from companion.link import MavlinkLink, Telemetry
-from companion.step import arrival_value, gradient_actions, learner_rewards, safe_actions
+from companion.core.actions import STAY, velocity_setpoints
+from companion.core.step import arrival_value, gradient_actions, learner_rewards, safe_actions
+from companion.offline.flight import Flight
+from companion.onboard.agent import Agent, FlyOptions, LiveReadings
+from companion.onboard.link import MavlinkLink, Telemetry
 from missions import load_mission
 from sim_vehicle import Swarm
 

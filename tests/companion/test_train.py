@@ -5,9 +5,9 @@ import csv
 import numpy as np
 import pytest
 
-from companion.evaluate import evaluate, gradient_policy, model_policy, random_policy
-from companion.train import CSV_FIELDS, train
-from companion.weights import CheckpointError, load_checkpoint, model_nbytes
+from companion.core.weights import CheckpointError, load_checkpoint, model_nbytes
+from companion.offline.evaluate import evaluate, gradient_policy, model_policy, random_policy
+from companion.offline.train import CSV_FIELDS, train
 from missions import load_mission
 
 SMALL = {"learning.actor_hidden": [64, 64], "learning.critic_hidden": [64, 64]}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.cli import main
-from companion.train import train
+from companion.offline.train import train
 from missions import load_mission
 
 

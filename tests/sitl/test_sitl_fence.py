@@ -1,4 +1,4 @@
-"""The autopilot's own fence on the real ArduCopter SITL (companion.autopilot_fence).
+"""The autopilot's own fence on the real ArduCopter SITL (companion.onboard.autopilot_fence).
 
 The companion writes the mission's area and altitude band into ArduPilot's fence before it
 arms; a second client on SERIAL1 reads it back on its own (mission protocol, parameters),
@@ -25,8 +25,8 @@ import pytest
 from pymavlink import mavutil
 from sitlhelpers import COMPANION, ORIGIN, SOURCE_SET, ArduSitl
 
-from companion.autopilot_fence import autopilot_fence, install_autopilot_fence
-from companion.link import MavlinkLink, MissionItem
+from companion.onboard.autopilot_fence import autopilot_fence, install_autopilot_fence
+from companion.onboard.link import MavlinkLink, MissionItem
 from missions import Mission, load_mission
 
 SPEEDUP = 5.0
@@ -135,9 +135,9 @@ def test_the_fence_is_written_and_read_back_on_a_real_arducopter(
 
 def leaver_model(tmp_path: Path, mission: Mission) -> Path:
     """A checkpoint whose greedy action is always "east" (as tests/companion's)."""
-    from companion.actions import DIRECTIONS
-    from companion.step import make_policy, perception_config
-    from companion.weights import save_checkpoint
+    from companion.core.actions import DIRECTIONS
+    from companion.core.step import make_policy, perception_config
+    from companion.core.weights import save_checkpoint
 
     obs_dim = perception_config(mission, 1.0).state_size
     weights = make_policy(mission, 1, obs_dim, seed=0).get_weights(0)

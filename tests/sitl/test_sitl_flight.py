@@ -200,10 +200,10 @@ def test_a_policy_that_tries_to_leave_never_leaves_the_fence_on_the_sitl(
 ) -> None:
     """The companion's own geofence (no autopilot fence) against the real vehicle's
     dynamics: flying at a wall at full speed, it stops inside."""
-    from companion.actions import DIRECTIONS
-    from companion.agent import Agent, FlyOptions
-    from companion.link import MavlinkLink
-    from companion.virtual_gas import VirtualGas
+    from companion.core.actions import DIRECTIONS
+    from companion.onboard.agent import Agent, FlyOptions
+    from companion.onboard.link import MavlinkLink
+    from companion.onboard.virtual_gas import VirtualGas
 
     sitl = sitls(speedup=SPEEDUP)
     mission = load_mission("quick", {"world.sources": [{"position": [12.0, -8.0], "height": 12.0}]})
@@ -238,7 +238,7 @@ def test_a_policy_that_tries_to_leave_never_leaves_the_fence_on_the_sitl(
 def test_learns_on_board_and_federates_while_flying_the_sitl(
     sitls: Callable[..., ArduSitl], tmp_path: Path
 ) -> None:
-    from companion.step import make_policy, perception_config
+    from companion.core.step import make_policy, perception_config
     from fedserver.client import FedClient
     from fedserver.codec import save_file
     from fedserver.local import LocalServer

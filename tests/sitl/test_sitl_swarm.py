@@ -151,7 +151,7 @@ def test_three_cold_sitls_fly_as_a_swarm_to_the_source_without_colliding(
 
 @pytest.mark.parametrize("sysid", [0, 256])
 def test_a_swarm_link_needs_a_mavlink_system_id(sysid: int) -> None:
-    from companion.swarm_link import SwarmLink
+    from companion.onboard.swarm_link import SwarmLink
     from swarm_common.geodesy import GeodeticFrame
 
     with pytest.raises(ValueError, match="system_id"):

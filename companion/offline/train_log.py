@@ -1,7 +1,7 @@
 """The offline trainer's diagnostics: ``updates.csv``, and TensorBoard when asked for.
 
 One ``updates.csv`` row per PPO update and UAV (:data:`UPDATE_FIELDS`): the update's
-:class:`companion.ppo.Diagnostics` under CleanRL's names without their ``losses/`` prefix,
+:class:`companion.core.ppo.Diagnostics` under CleanRL's names without their ``losses/`` prefix,
 and the trainer's ``charts/SPS`` as ``sps``. With a TensorBoard folder the same numbers go
 to ``torch.utils.tensorboard`` under CleanRL's names (``losses/approx_kl``: the mean over the
 UAVs, ``losses/approx_kl/uav0``...: each UAV's), with the episode's score and success rate;
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.ppo import DIAGNOSTIC_NAMES, Diagnostics
+from companion.core.ppo import DIAGNOSTIC_NAMES, Diagnostics
 
 __all__ = ["SHARED_MODEL", "UPDATE_FIELDS", "TrainingLog", "require_tensorboard", "summary_writer"]
 

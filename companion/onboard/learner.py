@@ -2,7 +2,7 @@
 
 The control loop acts with ``policy`` (sampled actions, as in training) and hands every
 decision to ``record``; every ``learning.horizon`` decisions the batch goes to a learner
-process (:mod:`companion.learner_process`), which runs the same ``PPO.update`` as offline
+process (:mod:`companion.onboard.learner_process`), which runs the same ``PPO.update`` as offline
 training on its own copy of the networks and optimiser, and writes the checkpoint. The
 update used to run on a thread of this interpreter and stalled the setpoint stream for up
 to 0.22 s through the GIL (issue 11 item 6); in another process no setpoint waits for it.
@@ -25,17 +25,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from companion.learner_process import LearnerFailed, LearnerProcess
-from companion.policy import ActorCritic
-from companion.ppo import PPOConfig, RolloutBuffer
-from companion.step import arrival_value, learner_rewards
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPOConfig, RolloutBuffer
+from companion.core.step import arrival_value, learner_rewards
+from companion.onboard.learner_process import LearnerFailed, LearnerProcess
 from fedserver.client import BackgroundClient
 from fedserver.weights import NamedArrays
 from missions import Mission
 
 __all__ = ["OnboardLearner"]
 
-log = logging.getLogger("companion.onboard")
+log = logging.getLogger("companion.onboard.learner")
 
 CLOSE_TIMEOUT_S = 120.0
 """How long ``close`` waits for a running update (s); one takes well under a second."""
@@ -125,9 +125,9 @@ class OnboardLearner:
         self, state: np.ndarray, *, reward: float, collided: bool, arrived: bool
     ) -> None:
         """The state after the last recorded decision and that decision's Algorithm 2
-        reward (collision penalty included: ``companion.perception.reward``, as offline);
+        reward (collision penalty included: ``companion.core.perception.reward``, as offline);
         stores the transition, paid the arrived state's value when it arrived
-        (``companion.step.learner_rewards``, as offline)."""
+        (``companion.core.step.learner_rewards``, as offline)."""
         if self._last is None:
             return
         s, a, logp, v, learnable = self._last

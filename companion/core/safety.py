@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.actions import DIRECTIONS, STAY
+from companion.core.actions import DIRECTIONS, STAY
 
 
 def separation_filter(

@@ -1,14 +1,13 @@
 """The paper's Section 5 experiments as resumable sweeps (``companion experiment NAME``).
 
-An experiment is a list of settings (number of UAVs, mode, noise, participation ratio,
-upload loss, send paths); every setting is trained once per seed with
-:func:`companion.train.train`, each run in its own folder ``DIR/NAME/runs/<setting>-s<seed>``.
-A run writes ``run.json`` last, atomically: a folder with a ``run.json`` whose key matches
-is complete and is not redone when the sweep is started again. The key is a hash of what
-decides the result (the resolved mission, mode, UAVs, episodes, seed, evaluation plan), so
-the same run asked for by two experiments (FRL with 3 UAVs is in Figs. 5, 7 and 9) is
-trained once and copied. Runs are independent and seeded, so the results do not depend on
-how many worker processes ran them.
+An experiment is a list of settings (number of UAVs, mode, noise, participation ratio, upload loss,
+send paths); every setting is trained once per seed with :func:`companion.offline.train.train`, each
+run in its own folder ``DIR/NAME/runs/<setting>-s<seed>``. A run writes ``run.json`` last,
+atomically: a folder with a ``run.json`` whose key matches is complete and is not redone when the
+sweep is started again. The key is a hash of what decides the result (the resolved mission, mode,
+UAVs, episodes, seed, evaluation plan), so the same run asked for by two experiments (FRL with 3
+UAVs is in Figs. 5, 7 and 9) is trained once and copied. Runs are independent and seeded, so the
+results do not depend on how many worker processes ran them.
 
 Per experiment, ``DIR/NAME/`` gets ``episodes.csv`` (every run's episodes with ``setting``
 and ``seed`` columns), ``summary.csv`` and ``summary.md`` (per setting, over seeds) and
@@ -37,16 +36,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from companion.evaluate import evaluate, gradient_policy, model_policy, random_policy
-from companion.plots import (
+from companion.core.weights import load_checkpoint
+from companion.offline.evaluate import evaluate, gradient_policy, model_policy, random_policy
+from companion.offline.plots import (
     plot_baselines,
     plot_comm,
     plot_positions_grid,
     plot_sweep,
     read_episodes,
 )
-from companion.train import CSV_FIELDS, Mode, make_policy, train
-from companion.weights import load_checkpoint
+from companion.offline.train import CSV_FIELDS, Mode, make_policy, train
 from missions import Mission, load_mission
 
 Backend = Literal["local", "ray"]

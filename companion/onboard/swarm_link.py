@@ -30,7 +30,7 @@ from swarm_common.payload import PayloadDecoder, encode_neighbours
 
 __all__ = ["SwarmLink"]
 
-log = logging.getLogger("companion.swarm_link")
+log = logging.getLogger("companion.onboard.swarm_link")
 
 
 class SwarmLink:

@@ -42,21 +42,21 @@ from typing import IO, Any, Literal, Protocol
 import numpy as np
 import torch
 
-from companion.actions import N_ACTIONS, velocity_setpoints
-from companion.autopilot_fence import install_autopilot_fence
-from companion.geofence import Geofence
-from companion.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
-from companion.onboard import OnboardLearner
-from companion.perception import build_state, onboard_arrived, reward
-from companion.step import gradient_actions, intended_actions, perception_config, safe_actions
-from companion.swarm_link import SwarmLink
-from companion.virtual_gas import VirtualGas
+from companion.core.actions import N_ACTIONS, velocity_setpoints
+from companion.core.geofence import Geofence
+from companion.core.perception import build_state, onboard_arrived, reward
+from companion.core.step import gradient_actions, intended_actions, perception_config, safe_actions
+from companion.onboard.autopilot_fence import install_autopilot_fence
+from companion.onboard.learner import OnboardLearner
+from companion.onboard.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
+from companion.onboard.swarm_link import SwarmLink
+from companion.onboard.virtual_gas import VirtualGas
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, arrival_concentration, make_plume
 
 __all__ = ["Agent", "FlyOptions", "LiveReadings", "arrival_level"]
 
-log = logging.getLogger("companion.agent")
+log = logging.getLogger("companion.onboard.agent")
 
 EndAction = Literal["land", "rtl", "hold"]
 
@@ -114,7 +114,7 @@ class FlyOptions:
     """Vehicle seconds between retries of a command refused as "not now"."""
     autopilot_fence: bool = True
     """Before arming, write the area and altitude band into the autopilot's own geofence
-    with a breach action, and read it back (companion.autopilot_fence): it holds even if
+    with a breach action, and read it back (companion.onboard.autopilot_fence): it holds even if
     the companion dies."""
 
 
@@ -540,7 +540,7 @@ class Agent:
         return build_state(readings, self.cfg), bool(onboard_arrived(readings.gas, self.cfg)[0])
 
     def safe_action(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
-        """The offline episode's safety rules (``companion.step.safe_actions``) for this UAV,
+        """The offline episode's safety rules (``companion.core.step.safe_actions``) for this UAV,
         with the neighbours its payload and the swarm link report, each on its move."""
         neighbours, moving = tel.neighbours, tel.neighbour_velocities
         if self.swarm is not None:
@@ -713,7 +713,7 @@ class Agent:
                 next_wall = time.monotonic()
 
     def _limit(self, velocity: np.ndarray, tel: Telemetry) -> np.ndarray:
-        """Speed limit, then the geofence (``companion.geofence``) at the newest position."""
+        """Speed limit, then the geofence (``companion.core.geofence``) at the newest position."""
         assert tel.pos_enu is not None
         position = np.array([tel.pos_enu[0], tel.pos_enu[1], tel.relative_alt or 0.0])
         return self.fence.limit(velocity, position)

@@ -1,19 +1,19 @@
 """The gas search as a PettingZoo parallel environment and a single-agent Gymnasium one.
 
 For training with other libraries (Stable-Baselines3, RLlib, CleanRL, ...) on our world and
-perception. Both views step one :class:`~companion.flight.Flight`, so state, reward,
+perception. Both views step one :class:`~companion.offline.flight.Flight`, so state, reward,
 arrival, the safety filter and the simulator are exactly the offline trainer's.
 
 - :class:`GasSearchParallelEnv`: the swarm, agents ``uav_0`` .. ``uav_{n-1}``. A UAV that
   arrives or crashes is terminated and leaves ``agents``; at the time limit every UAV still
   searching is truncated.
 - :class:`GasSearchEnv`: one UAV alone in the mission's world (a swarm of one), also
-  registered with Gymnasium as :data:`ENV_ID`: ``gymnasium.make("companion.envs:"
+  registered with Gymnasium as :data:`ENV_ID`: ``gymnasium.make("companion.offline.envs:"
   + ENV_ID, mission="quick")`` imports this module and builds it.
 
 Rewards are Algorithm 2's. An arrived UAV holds and would earn ``arrival_reward`` on every
 later step, but those steps are not the policy's, so its trajectory ends at arrival;
-``arrival_bonus="absorbing"`` (the default, as in :mod:`companion.train`) pays their
+``arrival_bonus="absorbing"`` (the default, as in :mod:`companion.offline.train`) pays their
 discounted sum ``gamma * arrival_reward / (1 - gamma)`` on the arrival step, and ``"paper"``
 pays Algorithm 2 alone, which makes orbiting the source worth more than arriving.
 
@@ -36,9 +36,9 @@ import numpy.typing as npt
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from companion.actions import N_ACTIONS, STAY
-from companion.flight import ArrivalTest, Flight
-from companion.step import arrival_value, learner_rewards, perception_config
+from companion.core.actions import N_ACTIONS, STAY
+from companion.core.step import arrival_value, learner_rewards, perception_config
+from companion.offline.flight import ArrivalTest, Flight
 from missions import Mission, load_mission
 from sim_vehicle import Swarm
 

@@ -84,7 +84,7 @@ def _trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ experiment sweeps
-# Drawn from arrays that companion.experiment computes from the runs' episodes.csv files.
+# Drawn from arrays that companion.offline.experiment computes from the runs' episodes.csv files.
 
 Curve = tuple[str, np.ndarray, np.ndarray]
 """(label, (seeds, episodes) of one quantity, (seeds, episodes) of another)."""
@@ -204,7 +204,8 @@ def plot_comm(
 
 def plot_baselines(rows: Sequence[dict[str, object]], out: Path, title: str, dpi: int = 80) -> Path:
     """Success rate (bars, one standard error) and steps to the source (box plots) on unseen
-    maps, per plume, noise level and policy. ``rows`` as companion.experiment writes them."""
+    maps, per plume, noise level and policy. ``rows`` as companion.offline.experiment writes
+    them."""
     plumes = list(dict.fromkeys(str(r["plume"]) for r in rows))
     policies = list(dict.fromkeys(str(r["policy"]) for r in rows))
     noises = sorted({float(str(r["noise"])) for r in rows})

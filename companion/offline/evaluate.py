@@ -3,7 +3,7 @@
 Every episode draws a new map from a seed stream disjoint from training's. UAVs fly "as
 flown": arrival is declared by the on-board concentration test (not ground truth), and a
 UAV succeeds when it is within the success threshold of the source at the episode's end and
-did not crash. The baselines fly through the same :class:`~companion.flight.Flight`:
+did not crash. The baselines fly through the same :class:`~companion.offline.flight.Flight`:
 ``gradient`` moves along the sensed gradient (and holds when the on-board test says it
 arrived), ``random`` picks uniformly among the 27 actions.
 """
@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from companion.actions import N_ACTIONS
-from companion.flight import ArrivalTest, Flight
-from companion.policy import ActorCritic
-from companion.step import gradient_actions
+from companion.core.actions import N_ACTIONS
+from companion.core.policy import ActorCritic
+from companion.core.step import gradient_actions
+from companion.offline.flight import ArrivalTest, Flight
 from missions import Mission
 from sim_vehicle import Swarm
 

@@ -17,7 +17,7 @@ learner, and a guarded one still imports everything it imports). What crosses, a
   start-up (``["init", mission JSON, layout, obs_dim, seed, checkpoint]``), then
   ``["update", n, last_value]``, ``["load"]`` and ``["stop"]`` to the child, and
   ``["updated", ms, diagnostics]`` or ``["error", traceback]`` back; ``diagnostics`` is
-  :meth:`companion.ppo.Diagnostics.of_model`'s record, CleanRL's names (``losses/approx_kl``
+  :meth:`companion.core.ppo.Diagnostics.of_model`'s record, CleanRL's names (``losses/approx_kl``
   ...) and ``samples``.
 
 Who may touch the shared block: at most one update is out at a time. While it is out, the
@@ -54,10 +54,10 @@ from typing import Any, NoReturn
 import numpy as np
 import torch
 
-from companion.actions import N_ACTIONS
-from companion.policy import ActorCritic
-from companion.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae, per_model_batch
-from companion.weights import save_checkpoint
+from companion.core.actions import N_ACTIONS
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae, per_model_batch
+from companion.core.weights import save_checkpoint
 from missions import Mission
 
 __all__ = ["Layout", "LearnerFailed", "LearnerProcess"]
@@ -73,7 +73,7 @@ _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 its path, ahead of the working directory that ``-c`` and ``-m`` would put there)."""
 _CHILD = (
     "import sys; sys.path.insert(0, sys.argv[1]); "
-    "from companion.learner_process import run_child; run_child(sys.argv[2:])"
+    "from companion.onboard.learner_process import run_child; run_child(sys.argv[2:])"
 )
 
 Field = tuple[str, tuple[int, ...], str]

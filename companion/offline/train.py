@@ -16,7 +16,7 @@ both give the same models bit for bit.
 
 All UAVs fly in the same world at once, so they can collide with each other. Per-episode,
 per-agent metrics go to ``episodes.csv``, each PPO update's diagnostics per UAV to
-``updates.csv`` (and TensorBoard, ``tensorboard=``: :mod:`companion.train_log`); the final
+``updates.csv`` (and TensorBoard, ``tensorboard=``: :mod:`companion.offline.train_log`); the final
 model to ``model.safetensors``.
 """
 
@@ -34,13 +34,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from companion.federation import HttpFederation
-from companion.flight import Flight
-from companion.policy import ActorCritic
-from companion.ppo import PPO, Diagnostics, PPOConfig, RolloutBuffer
-from companion.step import arrival_value, learner_rewards, make_policy
-from companion.train_log import TrainingLog, require_tensorboard
-from companion.weights import model_nbytes, save_checkpoint
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, Diagnostics, PPOConfig, RolloutBuffer
+from companion.core.step import arrival_value, learner_rewards, make_policy
+from companion.core.weights import model_nbytes, save_checkpoint
+from companion.offline.federation import HttpFederation
+from companion.offline.flight import Flight
+from companion.offline.train_log import TrainingLog, require_tensorboard
 from fedserver.channel import SimulatedChannel
 from missions import Mission
 from sim_vehicle import Swarm

@@ -11,8 +11,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from companion.policy import ActorCritic
-from companion.ppo import PPO, Batch, PPOConfig
+from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, Batch, PPOConfig
 
 
 class PerAgentLoop:

@@ -1,7 +1,7 @@
 """The companion's link to its flight controller through MAVSDK-Python 4.x (native binding).
 
-``MavsdkLink`` offers the same interface as ``companion.link.MavlinkLink`` (the pymavlink
-backend), so the same ``companion.agent.Agent`` flies a vehicle through either. It reuses
+``MavsdkLink`` offers the same interface as ``companion.onboard.link.MavlinkLink`` (the pymavlink
+backend), so the same ``companion.onboard.agent.Agent`` flies a vehicle through either. It reuses
 that module's ``Telemetry``, ``LinkError``, ``Flavour`` and mode names.
 
 MAVSDK's asyncio API runs on a private event loop in a background thread. Subscriptions
@@ -13,7 +13,7 @@ What MAVSDK's plugins give and what they do not (checked against MAVSDK-Python 4
 
 - Position, velocity, armed, landed state, battery, home: telemetry plugin.
 - Flight mode: MAVSDK's ``FlightMode`` is PX4's vocabulary. It is mapped back to our names
-  (``companion.link.ARDUPILOT_MODES`` / ``PX4_MODES``): for ArduPilot GUIDED shows as
+  (``companion.onboard.link.ARDUPILOT_MODES`` / ``PX4_MODES``): for ArduPilot GUIDED shows as
   OFFBOARD (-> ``GUIDED``), LOITER (and BRAKE) as HOLD (-> ``LOITER``), RTL as
   RETURN_TO_LAUNCH; for PX4 HOLD -> ``AUTO.LOITER`` and so on. ``custom_mode`` is the
   HEARTBEAT's own when raw messages are on (below), else the number of the mapped name.
@@ -63,7 +63,7 @@ first port); PX4's telemetry rates through ``telemetry.set_rate_*``.
 Identity: MAVSDK is configured as a ground station (its system 245, component 190), as in
 tests/sim_vehicle/test_mavlink_mavsdk.py; unlike ``MavlinkLink`` the companion does not
 take its vehicle's system id. MAVSDK has no MAVLink signing: there is no ``signing_key``.
-MAVSDK's own log lines go to the Python logger ``companion.link_mavsdk.mavsdk``.
+MAVSDK's own log lines go to the Python logger ``companion.onboard.link_mavsdk.mavsdk``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from companion.link import (
+from companion.onboard.link import (
     ARDUPILOT_DATA_STREAMS,
     ARDUPILOT_MODES,
     MAV,
@@ -100,12 +100,12 @@ from swarm_common.payload import PayloadDecoder
 
 __all__ = ["MavsdkLink", "flight_mode_name"]
 
-log = logging.getLogger("companion.link_mavsdk")
+log = logging.getLogger("companion.onboard.link_mavsdk")
 
 T = TypeVar("T")
 
 ARDUPILOT_STREAMS = {"MAV1_EXT_STAT": 2, "MAV1_POSITION": 10, "MAV1_EXTRA1": 5, "MAV1_EXTRA3": 2}
-"""``companion.link.ARDUPILOT_DATA_STREAMS``'s rates as MAV1_* parameters, through the
+"""``companion.onboard.link.ARDUPILOT_DATA_STREAMS``'s rates as MAV1_* parameters, through the
 param plugin, when there is no MavlinkDirect: right only when MAVSDK is on the
 autopilot's first MAVLink port."""
 
@@ -222,7 +222,7 @@ def _forward_mavsdk_logs() -> None:
         from mavsdk.logging import LogLevel, log_subscribe
     except ImportError:
         return
-    sink = logging.getLogger("companion.link_mavsdk.mavsdk")
+    sink = logging.getLogger("companion.onboard.link_mavsdk.mavsdk")
     levels = {
         LogLevel.DEBUG: logging.DEBUG,
         LogLevel.INFO: logging.DEBUG,
@@ -782,7 +782,7 @@ class MavsdkLink(LinkState):
     def return_to_launch(self) -> None:
         self.set_mode("RTL")
 
-    # -- parameters and the fence (companion.autopilot_fence) ---------------------------
+    # -- parameters and the fence (companion.onboard.autopilot_fence) ---------------------------
 
     def read_param(self, name: str) -> float:
         """A parameter's value through the param plugin (float, else int)."""

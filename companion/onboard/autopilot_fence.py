@@ -1,6 +1,6 @@
 """The autopilot's own geofence, written by the companion before it takes control (issue 11).
 
-The companion's fence (``companion.agent``: setpoints clipped ``safety.geofence_margin``
+The companion's fence (``companion.onboard.agent``: setpoints clipped ``safety.geofence_margin``
 inside the area) holds only while the companion runs. Killed, it leaves the autopilot
 flying its last setpoint: ArduCopter for GUID_TIMEOUT (3 s, 6 m at 2 m/s, against a 2 m
 margin), and ArduPilot's own fence is off by default. So before arming, the companion
@@ -35,7 +35,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from companion.link import MAV, Flavour, LinkError, MissionItem, VehicleLink
+from companion.onboard.link import MAV, Flavour, LinkError, MissionItem, VehicleLink
 from missions import Mission
 from swarm_common.geodesy import GeodeticFrame
 

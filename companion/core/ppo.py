@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from companion.policy import ActorCritic
+from companion.core.policy import ActorCritic
 from missions.schema import Learning
 
 _TABLE3 = Learning()

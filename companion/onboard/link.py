@@ -21,7 +21,7 @@ What it does, as a companion computer on a real vehicle should (../shared/MAVLIN
   type_mask (0x0DC7);
 - sets parameters in their own type (PX4 integers bytewise), confirmed by the PARAM_VALUE
   that answers, and uploads and reads back the fence with the mission protocol
-  (MAV_MISSION_TYPE_FENCE), for ``companion.autopilot_fence``.
+  (MAV_MISSION_TYPE_FENCE), for ``companion.onboard.autopilot_fence``.
 
 Optional MAVLink 2 signing with a 32-byte key from a file.
 """
@@ -107,7 +107,7 @@ _INT_PARAM_FORMATS = {
 }
 """struct formats of PX4's bytewise integer parameters (the int in the float's 4 bytes)."""
 
-log = logging.getLogger("companion.link")
+log = logging.getLogger("companion.onboard.link")
 
 PREARM_CHECK = 0x10000000
 """SYS_STATUS sensor bit MAV_SYS_STATUS_PREARM_CHECK: the autopilot's pre-arm checks pass."""
@@ -239,7 +239,7 @@ def wait_for_telemetry(
 
 class VehicleLink(Protocol):
     """What the live agent needs from a link: ``MavlinkLink`` (pymavlink) and
-    ``companion.link_mavsdk.MavsdkLink`` (MAVSDK) both provide it."""
+    ``companion.onboard.link_mavsdk.MavsdkLink`` (MAVSDK) both provide it."""
 
     flavour: Flavour | None
     mav_type: int | None
@@ -557,7 +557,7 @@ class MavlinkLink(LinkState):
             0,
         )
 
-    # -- parameters and the fence (companion.autopilot_fence) ---------------------------
+    # -- parameters and the fence (companion.onboard.autopilot_fence) ---------------------------
 
     def read_param(self, name: str, timeout: float = 1.0, retries: int = 3) -> float:
         """PARAM_REQUEST_READ, waiting for its PARAM_VALUE; the value (``LinkError`` if the

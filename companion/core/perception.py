@@ -28,7 +28,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from companion.actions import DIRECTIONS, STAY
+from companion.core.actions import DIRECTIONS, STAY
 
 StateKind = Literal["paper", "extended"]
 

@@ -9,7 +9,7 @@ with half the mission's acceleration limit as the braking budget; a vehicle foun
 is flown back in at up to 1 m/s. :meth:`Geofence.excursion` measures how far a position is
 outside the area itself (not the margin): what the flight summary reports.
 
-The autopilot's own fence (``companion.autopilot_fence``) is the backstop for when the
+The autopilot's own fence (``companion.onboard.autopilot_fence``) is the backstop for when the
 companion is gone; this one keeps the vehicle from ever meeting it.
 """
 

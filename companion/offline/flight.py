@@ -15,9 +15,9 @@ from typing import Literal
 
 import numpy as np
 
-from companion.actions import STAY, velocity_setpoints
-from companion.perception import PerceptionConfig, build_state, onboard_arrived, reward
-from companion.step import perception_config, safe_actions
+from companion.core.actions import STAY, velocity_setpoints
+from companion.core.perception import PerceptionConfig, build_state, onboard_arrived, reward
+from companion.core.step import perception_config, safe_actions
 from missions import Mission
 from sim_vehicle import Readings, Swarm
 

@@ -4,8 +4,8 @@ A decision takes raw readings to Algorithm 1's state, the policy's action throug
 mission's safety rules to the action flown, and, once the next readings are in, that
 action's reward: Algorithm 2 with the collision penalty in place of the move's reward, and,
 for the learner, the value of the absorbing arrived state on the step that arrives. The
-offline episode (``companion.flight``) calls it with every UAV of the swarm (n of them), the
-live agent (``companion.agent``) with one. Everything here is pure: no sockets, no clocks.
+offline episode (``companion.offline.flight``) calls it with every UAV of the swarm (n of them), the
+live agent (``companion.onboard.agent``) with one. Everything here is pure: no sockets, no clocks.
 
 - :func:`perception_config`: the perception settings a mission implies.
 - :func:`safe_actions`: the obstacle and separation rules (``safety.*``) for n UAVs, with
@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.actions import N_ACTIONS, STAY, best_direction
-from companion.perception import PerceptionConfig, sensed_gradient
-from companion.policy import ActorCritic
-from companion.safety import obstacle_filter, separation_filter
-from companion.weights import CheckpointError, load_checkpoint
+from companion.core.actions import N_ACTIONS, STAY, best_direction
+from companion.core.perception import PerceptionConfig, sensed_gradient
+from companion.core.policy import ActorCritic
+from companion.core.safety import obstacle_filter, separation_filter
+from companion.core.weights import CheckpointError, load_checkpoint
 from missions import Mission, MissionError, mission_from_dict
 from missions.schema import Learning
 from swarm_common.sensors import sensor_offsets
