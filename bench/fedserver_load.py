@@ -284,6 +284,57 @@ def _memory_kib(pid: int, field: str) -> int:
     raise KeyError(field)
 
 
+def _burst(
+    url: str,
+    pid: int,
+    model: dict[str, np.ndarray],
+    cases: list[tuple[str, bytes, dict[str, str]]],
+    identities: int,
+    kind: str,
+    size: int,
+    idle: int,
+) -> dict[str, Any]:
+    """``size`` hostile uploads at once (and, ``mixed``, ``size // 8`` bodies held open) at
+    the server ``pid`` listening on ``url``; its peak memory over ``idle`` KiB."""
+    model_bytes = len(encode(model))
+    Path(f"/proc/{pid}/clear_refs").write_text("5")  # VmHWM := VmRSS
+    start = _memory_kib(pid, "VmRSS")
+    answers: list[str] = []
+    held = [
+        _hold_open(url, encode(model), f"uav{i % identities + 1}", f"held-{size}-{i}")
+        for i in range(size // 8 if kind == "mixed" else 0)
+    ]
+
+    def send(i: int) -> None:
+        _, body, over = cases[i % len(cases)]
+        client_id = f"uav{(i + size // 8) % identities + 1}"
+        answers.append(_post(url, body, client_id, f"h{size}-{i}", over))
+
+    threads = [threading.Thread(target=send, args=(i,)) for i in range(size)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    elapsed = time.perf_counter() - t0
+    time.sleep(max(0.0, 3.0 - elapsed))  # the held bodies stay open 3 s at least
+    for sock in held:
+        sock.close()
+    time.sleep(0.5)
+    peak = _memory_kib(pid, "VmHWM")
+    return {
+        "uploads": size,
+        "held_open": len(held),
+        "rss_before_mib": start / 1024,
+        "peak_rss_mib": peak / 1024,
+        "peak_over_idle_mib": (peak - idle) / 1024,
+        "peak_over_idle_models": (peak - idle) * 1024 / model_bytes,
+        "rss_after_mib": _memory_kib(pid, "VmRSS") / 1024,
+        "answers": dict(Counter(answers).most_common()),
+        "seconds": elapsed,
+    }
+
+
 def hostile(
     model: dict[str, np.ndarray], command: list[str] | None, identities: int, kind: str
 ) -> dict[str, Any]:
@@ -316,45 +367,8 @@ def hostile(
             idle = _memory_kib(pid, "VmRSS")
             out["idle_rss_mib"] = idle / 1024
             for size in (40, 80):
-                Path(f"/proc/{pid}/clear_refs").write_text("5")  # VmHWM := VmRSS
-                start = _memory_kib(pid, "VmRSS")
-                answers: list[str] = []
-                held = [
-                    _hold_open(
-                        server.url, encode(model), f"uav{i % identities + 1}", f"held-{size}-{i}"
-                    )
-                    for i in range(size // 8 if kind == "mixed" else 0)
-                ]
-
-                def send(i: int, size: int = size, answers: list[str] = answers) -> None:
-                    _, body, over = cases[i % len(cases)]
-                    client_id = f"uav{(i + size // 8) % identities + 1}"
-                    answers.append(_post(server.url, body, client_id, f"h{size}-{i}", over))
-
-                threads = [threading.Thread(target=send, args=(i,)) for i in range(size)]
-                t0 = time.perf_counter()
-                for t in threads:
-                    t.start()
-                for t in threads:
-                    t.join(120)
-                elapsed = time.perf_counter() - t0
-                time.sleep(max(0.0, 3.0 - elapsed))  # the held bodies stay open 3 s at least
-                for sock in held:
-                    sock.close()
-                time.sleep(0.5)
-                peak = _memory_kib(pid, "VmHWM")
                 out["bursts"].append(
-                    {
-                        "uploads": size,
-                        "held_open": len(held),
-                        "rss_before_mib": start / 1024,
-                        "peak_rss_mib": peak / 1024,
-                        "peak_over_idle_mib": (peak - idle) / 1024,
-                        "peak_over_idle_models": (peak - idle) * 1024 / model_bytes,
-                        "rss_after_mib": _memory_kib(pid, "VmRSS") / 1024,
-                        "answers": dict(Counter(answers).most_common()),
-                        "seconds": elapsed,
-                    }
+                    _burst(server.url, pid, model, cases, identities, kind, size, idle)
                 )
             with FedClient(server.url, "uav1") as client:
                 after = client.status()

@@ -214,6 +214,51 @@ def measure(
     }
 
 
+def _real_time_ladder(
+    parent: Connection, mission: Any, ladder: list[int], args: argparse.Namespace
+) -> list[dict[str, Any]]:
+    """One row per rung at speedup 1, up to the first that misses real time."""
+    rows = []
+    for n in ladder:
+        try:
+            row = measure(
+                parent, mission, n, 1.0, args.seconds, args.stream_rate, args.payload_rate
+            )
+        except ValueError as exc:  # the mission's area does not hold n vehicles
+            print(f"sim_capacity: stopping the ladder at {n} vehicles: {exc}", file=sys.stderr)
+            break
+        rows.append(row)
+        if not args.json:
+            print(_line(row), flush=True)
+        if not row["real_time"]:
+            break
+    return rows
+
+
+def _speedup(parent: Connection, mission: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """10 vehicles at ``--speedup``, ``--repeats`` times: the median run, with every run's
+    speedup reached."""
+    runs = []
+    for _ in range(args.repeats):
+        runs.append(
+            measure(
+                parent,
+                mission,
+                10,
+                args.speedup,
+                args.seconds,
+                args.stream_rate,
+                args.payload_rate,
+            )
+        )
+        if not args.json:
+            print(_line(runs[-1]), flush=True)
+    runs.sort(key=lambda r: r["ratio"])
+    fast = dict(runs[len(runs) // 2])
+    fast["speedup_reached_runs"] = [r["speedup_reached"] for r in runs]
+    return fast
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("--max-vehicles", type=int, default=100, help="top of the ladder")
@@ -237,38 +282,8 @@ def main() -> int:
     clients.start()
     t_start = time.perf_counter()
     try:
-        rows = []
-        for n in ladder:
-            try:
-                row = measure(
-                    parent, mission, n, 1.0, args.seconds, args.stream_rate, args.payload_rate
-                )
-            except ValueError as exc:  # the mission's area does not hold n vehicles
-                print(f"sim_capacity: stopping the ladder at {n} vehicles: {exc}", file=sys.stderr)
-                break
-            rows.append(row)
-            if not args.json:
-                print(_line(row), flush=True)
-            if not row["real_time"]:
-                break
-        runs = []
-        for _ in range(args.repeats):
-            runs.append(
-                measure(
-                    parent,
-                    mission,
-                    10,
-                    args.speedup,
-                    args.seconds,
-                    args.stream_rate,
-                    args.payload_rate,
-                )
-            )
-            if not args.json:
-                print(_line(runs[-1]), flush=True)
-        runs.sort(key=lambda r: r["ratio"])
-        fast = dict(runs[len(runs) // 2])
-        fast["speedup_reached_runs"] = [r["speedup_reached"] for r in runs]
+        rows = _real_time_ladder(parent, mission, ladder, args)
+        fast = _speedup(parent, mission, args)
         parent.send(("exit",))
         clients.join(timeout=5)
     finally:

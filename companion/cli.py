@@ -29,7 +29,7 @@ from companion.offline.evaluate import (
 from companion.offline.plots import plot_final_positions, plot_scores
 from companion.offline.train import train
 from companion.onboard.link import LinkError
-from missions import Mission, MissionError, load_mission, parse_overrides
+from missions import NO_SAFETY, Mission, MissionError, load_mission, parse_overrides
 
 if TYPE_CHECKING:
     from companion.onboard.link import VehicleLink
@@ -77,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="override the mission's learning.state",
     )
-    t.add_argument("--separation", action="store_true", help="turn the separation rule on")
+    _add_safety(t)
     t.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
     _add_set(t)
     t.add_argument("--out", type=Path, required=True, help="output folder")
@@ -95,7 +95,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--sample", action="store_true", help="sample actions (default: greedy)")
     e.add_argument("--arrival", choices=("onboard", "truth"), default="onboard")
-    e.add_argument("--separation", action="store_true")
+    _add_safety(e)
     _add_set(e)
     e.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     e.set_defaults(func=_cmd_evaluate)
@@ -178,17 +178,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     f.add_argument("--log", type=Path, help="flight log, JSON lines")
     f.add_argument("--summary", type=Path, help="write the summary JSON here")
+    _add_safety(f)
     _add_set(f)
     f.set_defaults(func=_cmd_fly)
 
     d = sub.add_parser("demo", help="train FRL on the default mission, evaluate, plot")
     d.add_argument("--mission", default=DEFAULT_MISSION)
     d.add_argument("--episodes", type=int, default=500)
-    d.add_argument(
-        "--no-safety",
-        action="store_true",
-        help="fly without the separation and obstacle rules (the paper has neither)",
-    )
+    _add_safety(d)
     d.add_argument("--eval-episodes", type=int, default=50)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
@@ -196,6 +193,20 @@ def _parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
     _add_experiment(sub)
     return p
+
+
+def _add_safety(p: argparse.ArgumentParser) -> None:
+    """The one spelling of the safety settings in every command: they are the mission's
+    ``safety.*`` fields (``--set safety.battery_rtl_percent=30``), and ``--no-safety`` turns
+    the separation and obstacle rules off (the paper's setting, as the ``paper_bare``
+    mission)."""
+    p.add_argument(
+        "--no-safety",
+        action="store_true",
+        help="without the separation and obstacle rules (the paper has neither; on by default)."
+        " Every safety setting is a mission field: --set safety.min_separation=3,"
+        " safety.battery_rtl_percent, safety.link_timeout_s, safety.stale_s, ...",
+    )
 
 
 def _add_set(p: argparse.ArgumentParser) -> None:
@@ -212,8 +223,8 @@ def _mission(args: argparse.Namespace, state: str | None = None) -> Mission:
     overrides: dict[str, object] = parse_overrides(getattr(args, "set", []))
     if state is not None:
         overrides["learning.state"] = state
-    if getattr(args, "separation", False):
-        overrides["safety.separation_rule"] = True
+    if getattr(args, "no_safety", False):
+        overrides = {**NO_SAFETY, **overrides}  # an explicit --set safety.* still wins
     if getattr(args, "threads", None) is not None:
         overrides["learning.torch_threads"] = args.threads
     return load_mission(args.mission, overrides)
@@ -485,12 +496,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     _positive("episodes", args.episodes)
-    safety = (
-        {} if args.no_safety else {"safety.separation_rule": True, "safety.obstacle_rule": True}
-    )
-    mission = load_mission(args.mission, safety)
+    mission = _mission(args)
     out: Path = args.out
-    rules = "off" if args.no_safety else "on"
+    safety = mission.safety
+    rules = "on" if safety.separation_rule or safety.obstacle_rule else "off"
     print(
         f"1/3 federated training on {mission.name} ({mission.swarm.n_uavs} UAVs, "
         f"{args.episodes} episodes, {mission.learning.state} state, safety rules {rules})"
@@ -553,11 +562,7 @@ def _add_experiment(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     x.add_argument("--backend", choices=("local", "ray"), default="local")
     x.add_argument("--address", default=None, help="Ray cluster address (--backend ray)")
     x.add_argument("--mission", default=DEFAULT_MISSION, help="base mission")
-    x.add_argument(
-        "--no-safety",
-        action="store_true",
-        help="train without the separation and obstacle rules (on by default, as in the demo)",
-    )
+    _add_safety(x)
     x.add_argument("--eval-episodes", type=int, default=50, help="unseen maps (baselines)")
     x.add_argument(
         "--threshold",

@@ -14,8 +14,9 @@ offline trainer does not load the HTTP stack):
   zstd).
 - ``store``: the SQLite ledger and model files of a state folder.
 - ``rounds``: ``Coordinator``, synchronous rounds and buffered asynchronous aggregation.
-- ``app``: the FastAPI service; ``cli``: ``fedserver serve``; ``local``: ``LocalServer``,
-  a real server process on loopback.
+- ``app``: the FastAPI service, assembled from ``api`` (its routes, response bodies and
+  refusals, one concern a module); ``cli``: ``fedserver serve``; ``local``:
+  ``LocalServer``, a real server process on loopback.
 - ``client``: ``FedClient`` (blocking, retries, multipath) and ``BackgroundClient``.
 
 Exceptions (all in ``fedserver.errors``; every one is a ``ValueError``)::

@@ -11,9 +11,10 @@ from missions.loader import (
     parse_overrides,
     parse_value,
 )
-from missions.schema import Mission
+from missions.schema import NO_SAFETY, Mission
 
 __all__ = [
+    "NO_SAFETY",
     "Mission",
     "MissionError",
     "bundled_missions",

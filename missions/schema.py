@@ -418,7 +418,11 @@ class Federation(_Section):
 
 
 class Safety(_Section):
-    """Limits between the policy and the autopilot."""
+    """Limits between the policy and the autopilot, and what the live agent does when
+    something fails. One home for every safety setting: ``companion train``, ``evaluate``,
+    ``fly``, ``experiment`` and ``demo`` all read them from here (``--set safety.FIELD=V``),
+    and ``--no-safety`` turns the two rules off (the paper has neither; the bundled
+    ``paper_bare`` mission is the paper's setting with them off)."""
 
     max_speed: PositiveFloat = 5.0
     """m/s."""
@@ -428,14 +432,31 @@ class Safety(_Section):
     """Metres inside the area edge where setpoints are clipped."""
     min_separation: NonNegFloat = 2.0
     """Centre-to-centre distance the separation rule keeps between UAVs, metres."""
-    separation_rule: bool = False
-    """When on, a move that would bring a UAV within min_separation of another is replaced
-    by the nearest safe move (or stay)."""
-    obstacle_rule: bool = False
-    """When on, a move that would come within uav_radius + obstacle_margin of the nearest
-    ranged object (horizontally) is replaced by the nearest safe move (or stay)."""
+    separation_rule: bool = True
+    """A move that would bring a UAV within min_separation of another is replaced by the
+    nearest safe move (or stay). On by default: without it, 19.7% of UAVs collide on
+    unseen maps (docs/results.md)."""
+    obstacle_rule: bool = True
+    """A move that would come within uav_radius + obstacle_margin of the nearest ranged
+    object (horizontally) is replaced by the nearest safe move (or stay). On by default."""
     obstacle_margin: NonNegFloat = 1.0
     """Clearance the obstacle rule keeps beyond the UAV's radius, metres."""
+    battery_rtl_percent: Annotated[int, Field(ge=0, le=100)] = 20
+    """Live flight: at or below this battery level the companion sends the vehicle home
+    (RTL); 0 never does."""
+    link_timeout_s: PositiveFloat = 3.0
+    """Live flight: vehicle seconds without the autopilot's HEARTBEAT after which the link
+    counts as lost and the companion stops commanding (the autopilot's own failsafes act)."""
+    link_timeout_wall_s: NonNegFloat = 1.0
+    """...and at least this many wall seconds: a busy host that stalls a simulator (and so
+    its heartbeats) for a moment at speedup 10 is not a lost link."""
+    stale_s: PositiveFloat = 1.5
+    """Live flight: a position or gas reading older than this many vehicle seconds makes
+    the companion hold instead of deciding on it."""
+
+
+NO_SAFETY: dict[str, object] = {"safety.separation_rule": False, "safety.obstacle_rule": False}
+"""Mission overrides of ``--no-safety``: the paper's setting, without our two rules."""
 
 
 class Mission(_Section):

@@ -9,7 +9,7 @@ OUT=${1:-runs/learning_check}
 shift || true
 SEEDS=${*:-0}
 C=.venv/bin/companion
-RULES="--separation --set safety.obstacle_rule=true"
+NO_RULES="--no-safety"
 mkdir -p "$OUT"
 jobs_run() {  # name, seed, state, rules...
     local name=$1 seed=$2 state=$3; shift 3
@@ -19,16 +19,16 @@ jobs_run() {  # name, seed, state, rules...
     $C evaluate --model "$dir/model.safetensors" "$@" --episodes 100 --json > "$dir.json"
 }
 for seed in $SEEDS; do
-    jobs_run paper-rules "$seed" paper $RULES &
-    jobs_run extended-rules "$seed" extended $RULES &
+    jobs_run paper-rules "$seed" paper &
+    jobs_run extended-rules "$seed" extended &
     wait
-    jobs_run paper "$seed" paper &
-    jobs_run extended "$seed" extended &
+    jobs_run paper "$seed" paper $NO_RULES &
+    jobs_run extended "$seed" extended $NO_RULES &
     wait
 done
 for p in gradient random; do
-    $C evaluate --policy "$p" --episodes 100 --json > "$OUT/$p.json"
-    $C evaluate --policy "$p" $RULES --episodes 100 --json > "$OUT/$p-rules.json"
+    $C evaluate --policy "$p" $NO_RULES --episodes 100 --json > "$OUT/$p.json"
+    $C evaluate --policy "$p" --episodes 100 --json > "$OUT/$p-rules.json"
 done
 .venv/bin/python - "$OUT" <<'PY'
 import json, re, sys

@@ -46,7 +46,7 @@ from companion.offline.plots import (
     read_episodes,
 )
 from companion.offline.train import CSV_FIELDS, Mode, make_policy, train
-from missions import Mission, load_mission
+from missions import NO_SAFETY, Mission, load_mission
 
 Backend = Literal["local", "ray"]
 
@@ -86,8 +86,6 @@ DEFAULT_EPISODES = {
 """Episodes per run when ``--episodes`` is not given (the paper trains for 3000)."""
 
 DEFAULT_SEEDS = {name: (1 if name == "fig6" else 3) for name in (*EXPERIMENTS, *EXTRAS)}
-
-SAFETY_ON = {"safety.separation_rule": True, "safety.obstacle_rule": True}
 
 EVAL_NOISES = (0.0, 0.1, 0.4)
 """Sensor noise variances the baselines are evaluated at (0.1 is the paper mission's)."""
@@ -313,7 +311,7 @@ def plan(name: str, opts: SweepOptions) -> list[RunSpec]:
     """Every run of one experiment, validated (a bad override fails here, before any work)."""
     episodes = opts.episodes if opts.episodes is not None else DEFAULT_EPISODES[name]
     n_seeds = opts.seeds if opts.seeds is not None else DEFAULT_SEEDS[name]
-    base = {**(SAFETY_ON if opts.safety else {}), **opts.overrides}
+    base = {**({} if opts.safety else NO_SAFETY), **opts.overrides}
     runs: list[RunSpec] = []
     for setting in settings(name):
         overrides = {**base, **dict(setting.overrides)}

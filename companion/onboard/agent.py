@@ -15,11 +15,14 @@ Safety between the policy and the autopilot (every intervention logged with its 
 - speed limit ``safety.max_speed``; the separation and obstacle rules of ``safety``;
 - operator override: a mode change away from GUIDED/OFFBOARD by anyone else stops the
   commanding at once, for good;
-- link loss: no autopilot HEARTBEAT for ``link_timeout_s`` vehicle seconds (and at least
-  ``link_timeout_wall_s`` of wall time) stops commanding; the autopilot's own failsafes
-  stay in charge;
-- stale position or gas, or a policy that raises or gives NaN: the vehicle holds;
-- low battery: return to launch.
+- link loss: no autopilot HEARTBEAT for ``safety.link_timeout_s`` vehicle seconds (and at
+  least ``safety.link_timeout_wall_s`` of wall time) stops commanding; the autopilot's own
+  failsafes stay in charge;
+- position or gas older than ``safety.stale_s``, or a policy that raises or gives NaN: the
+  vehicle holds;
+- battery at or below ``safety.battery_rtl_percent``: return to launch.
+
+Every one of these settings is the mission's (``safety.*``), as in training.
 
 Timeouts and pacing are judged on the vehicle's clock (``MavlinkLink.speedup``), so the
 companion behaves the same against a SITL at ``--speedup 10`` as at 1.
@@ -94,13 +97,6 @@ class FlyOptions:
     """After the hold, at most this long to move aside from a neighbour below or above
     (within ``safety.min_separation`` horizontally) before the end action anyway."""
     end: EndAction = "land"
-    link_timeout_s: float = 3.0
-    link_timeout_wall_s: float = 1.0
-    """...and at least this many wall seconds: a busy host that stalls the simulator (and
-    so its heartbeats) for a moment at speedup 10 is not a lost link."""
-    stale_s: float = 1.5
-    """Position or gas older than this: hold."""
-    battery_rtl_percent: int = 20
     arm: bool = True
     """The companion may arm the vehicle (else it waits for the pilot to)."""
     ready_timeout_s: float = 120.0
@@ -391,7 +387,7 @@ class Agent:
 
     def _search(self) -> tuple[float | None, str]:
         """The decision loop; returns (vehicle seconds to the source or None, end reason)."""
-        link, opt = self.link, self.opt
+        link, opt, safety = self.link, self.opt, self.mission.safety
         period = opt.decision_period_s
         start_ms = link.telemetry().time_boot_ms
         next_ms = start_ms
@@ -412,7 +408,7 @@ class Agent:
             elapsed_s = (tel.time_boot_ms - start_ms) / 1000.0
             if (
                 tel.battery_remaining is not None
-                and tel.battery_remaining <= opt.battery_rtl_percent
+                and tel.battery_remaining <= safety.battery_rtl_percent
             ):
                 self._intervene("low_battery", f"{tel.battery_remaining}%")
                 self._stop_commanding("low_battery")
@@ -434,7 +430,10 @@ class Agent:
             if elapsed_s >= opt.time_limit_s:
                 return None, "time_limit"
             gas_age = self._gas_age_s(tel)
-            if link.vehicle_seconds_since(tel.received_wall) > opt.stale_s or gas_age > opt.stale_s:
+            if (
+                link.vehicle_seconds_since(tel.received_wall) > safety.stale_s
+                or gas_age > safety.stale_s
+            ):
                 self._intervene("stale_telemetry", f"gas {gas_age:.1f} s old")
                 self._command(np.zeros(3))
                 continue
@@ -659,7 +658,7 @@ class Agent:
                 self._shared.stop_reason = reason
 
     def _stream(self) -> None:
-        link, opt = self.link, self.opt
+        link, opt, safety = self.link, self.opt, self.mission.safety
         clipped_before = False
         next_wall = time.monotonic()
         while True:
@@ -671,8 +670,8 @@ class Agent:
             self._track_fence(tel)
             silent_wall = time.monotonic() - tel.heartbeat_wall
             if (
-                link.vehicle_seconds_since(tel.heartbeat_wall) > opt.link_timeout_s
-                and silent_wall > opt.link_timeout_wall_s
+                link.vehicle_seconds_since(tel.heartbeat_wall) > safety.link_timeout_s
+                and silent_wall > safety.link_timeout_wall_s
             ):
                 self._intervene("link_lost", "no autopilot HEARTBEAT")
                 self._stop_commanding("link_lost")
@@ -690,7 +689,10 @@ class Agent:
                 self._intervene(reason, f"mode changed to {tel.mode}")
                 self._stop_commanding(reason)
                 return
-            if tel.pos_enu is None or link.vehicle_seconds_since(tel.received_wall) > opt.stale_s:
+            if (
+                tel.pos_enu is None
+                or link.vehicle_seconds_since(tel.received_wall) > safety.stale_s
+            ):
                 velocity = np.zeros(3)
             else:
                 limited = self._limit(velocity, tel)

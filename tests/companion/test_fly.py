@@ -136,8 +136,11 @@ class Leaver:
         return np.array([self.action]), np.zeros(1), np.zeros(1)
 
 
-def run_agent(sim: Sim, policy: Any, seconds: float, **opts: Any) -> tuple[Agent, dict[str, Any]]:
-    link = MavlinkLink(sim.url(), sim.mission)
+def run_agent(
+    sim: Sim, policy: Any, seconds: float, mission: Mission | None = None, **opts: Any
+) -> tuple[Agent, dict[str, Any]]:
+    mission = sim.mission if mission is None else mission
+    link = MavlinkLink(sim.url(), mission)
     options = FlyOptions(
         decision_period_s=sim.mission.episode.decision_period,
         takeoff_altitude=sim.mission.swarm.start_altitude,
@@ -145,7 +148,7 @@ def run_agent(sim: Sim, policy: Any, seconds: float, **opts: Any) -> tuple[Agent
         end="hold",
         **opts,
     )
-    agent = Agent(link, sim.mission, options, policy=policy)
+    agent = Agent(link, mission, options, policy=policy)
     try:
         return agent, agent.run()
     finally:
@@ -390,7 +393,10 @@ def test_message_signing_lets_only_the_right_key_fly(tmp_path: Path, key: str) -
 def test_low_battery_returns_to_launch(sim: Sim) -> None:
     # The simulated battery drains 1/1200 per armed second, so it reads 99% within the
     # first seconds of the search.
-    _, summary = run_agent(sim, None, seconds=120.0, battery_rtl_percent=99)
+    low = sim.mission.model_copy(
+        update={"safety": sim.mission.safety.model_copy(update={"battery_rtl_percent": 99})}
+    )
+    _, summary = run_agent(sim, None, seconds=120.0, mission=low)
 
     assert summary["end_reason"] == "low_battery"
     assert summary["interventions"]["low_battery"] == 1

@@ -16,7 +16,7 @@ def test_all_names_exist() -> None:
 def test_public_names_are_exported() -> None:
     # Submodules become package attributes once anything imports them.
     modules = {"channel", "codec", "errors", "inbox", "strategy", "weights", "wire"}
-    modules |= {"store", "rounds", "app", "cli", "local", "client"}
+    modules |= {"store", "rounds", "app", "api", "cli", "local", "client"}
     public = {n for n in vars(fedserver) if not n.startswith("_")} - modules
 
     assert public == set(fedserver.__all__)

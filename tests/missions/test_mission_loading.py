@@ -27,6 +27,7 @@ def test_public_names_are_what_all_says() -> None:
     assert exported <= public
     assert exported == {
         "Mission",
+        "NO_SAFETY",
         "MissionError",
         "bundled_missions",
         "load_mission",
