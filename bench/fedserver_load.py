@@ -53,11 +53,11 @@ import safetensors.numpy
 import torch
 import zstandard
 
-from companion.evaluate import evaluate, model_policy
-from companion.flight import Flight
-from companion.policy import ActorCritic
-from companion.train import make_policy, train
-from companion.weights import load_checkpoint
+from companion.core.policy import ActorCritic
+from companion.core.weights import load_checkpoint
+from companion.offline.evaluate import evaluate, model_policy
+from companion.offline.flight import Flight
+from companion.offline.train import make_policy, train
 from fedserver.client import FedClient
 from fedserver.codec import checksum, encode, save_file
 from fedserver.local import LocalServer
