@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from typing import Any
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -435,19 +436,24 @@ class PayloadDecoder:
         kind = msg.get_type()
         if kind == "BAD_DATA":
             return self._reject("bad_data", "unparseable bytes")
-        if self.system_id is not None and msg.get_srcSystem() != self.system_id:
+        if kind not in self._HANDLERS:  # not the payload's: no need to look inside
+            return self.handle_fields(kind, msg.get_srcSystem(), {})
+        return self.handle_fields(kind, msg.get_srcSystem(), msg.to_dict())
+
+    def handle_fields(self, kind: str, src: int, fields: Mapping[str, Any]) -> bool:
+        """Take one message as its name, sender and fields by their MAVLink names (from
+        pymavlink's ``to_dict`` or MAVSDK's MavlinkDirect JSON); True if it updated a
+        payload value."""
+        if self.system_id is not None and src != self.system_id:
             self.ignored += 1
             return False
-        handler = {
-            "DEBUG_FLOAT_ARRAY": self._on_debug_float_array,
-            "NAMED_VALUE_FLOAT": self._on_named_value_float,
-            "DISTANCE_SENSOR": self._on_distance_sensor,
-            "ATTITUDE": self._on_attitude,
-            "ADSB_VEHICLE": self._on_adsb_vehicle,
-        }.get(kind)
+        handler = self._HANDLERS.get(kind)
         if handler is None:
             return self._ignore()
-        return handler(msg)
+        try:
+            return handler(self, fields)
+        except KeyError as missing:
+            return self._reject("missing_field", f"{kind} without {missing}")
 
     def _reject(self, reason: str, detail: str) -> bool:
         self.errors[reason] += 1
@@ -460,9 +466,9 @@ class PayloadDecoder:
         self.ignored += 1
         return False
 
-    def _array(self, msg: Any, what: str, want_k: int | None) -> FloatArray | str:
+    def _array(self, m: Mapping[str, Any], what: str, want_k: int | None) -> FloatArray | str:
         """The k values before the NaN padding, or the reason the array is malformed."""
-        data = np.asarray(msg.data, dtype=np.float32)
+        data = np.asarray(m["data"], dtype=np.float32)
         if data.shape != (DEBUG_ARRAY_LENGTH,):
             return f"{what}: expected {DEBUG_ARRAY_LENGTH} floats, got {data.shape}"
         padding = np.isnan(data)
@@ -477,25 +483,25 @@ class PayloadDecoder:
             return f"{what}: {k} values, expected {want_k}"
         return data[:k].astype(np.float64)
 
-    def _on_debug_float_array(self, msg: Any) -> bool:
-        name = msg.name
+    def _on_debug_float_array(self, m: Mapping[str, Any]) -> bool:
+        name = m["name"]
         if name == GAS_NAME:
-            if msg.array_id != GAS_ARRAY_ID:
-                return self._reject("gas_array_id", f"GAS with array_id {msg.array_id}")
+            if m["array_id"] != GAS_ARRAY_ID:
+                return self._reject("gas_array_id", f"GAS with array_id {m['array_id']}")
             want_k = self.expected_k if self._layout is None else self._layout.shape[0]
-            values = self._array(msg, "gas", want_k)
+            values = self._array(m, "gas", want_k)
             if isinstance(values, str):
                 return self._reject("gas_values", values)
             self._gas = _frozen(values)
-            self._gas_time_usec = int(msg.time_usec)
+            self._gas_time_usec = int(m["time_usec"])
             return True
         if name in LAYOUT_ARRAYS:
-            if msg.array_id != LAYOUT_ARRAYS[name]:
-                return self._reject("layout_array_id", f"{name} with array_id {msg.array_id}")
-            values = self._array(msg, "layout", self.expected_k)
+            if m["array_id"] != LAYOUT_ARRAYS[name]:
+                return self._reject("layout_array_id", f"{name} with array_id {m['array_id']}")
+            values = self._array(m, "layout", self.expected_k)
             if isinstance(values, str):
                 return self._reject("layout_values", values)
-            return self._on_layout_axis(list(LAYOUT_ARRAYS).index(name), msg.time_usec, values)
+            return self._on_layout_axis(list(LAYOUT_ARRAYS).index(name), m["time_usec"], values)
         return self._ignore()
 
     def _on_layout_axis(self, axis: int, time_usec: int, values: FloatArray) -> bool:
@@ -511,38 +517,38 @@ class PayloadDecoder:
         self._layout = _frozen(np.stack(parts, axis=1))
         return True
 
-    def _on_named_value_float(self, msg: Any) -> bool:
-        if msg.name != GAS_MEAN_NAME:
+    def _on_named_value_float(self, m: Mapping[str, Any]) -> bool:
+        if m["name"] != GAS_MEAN_NAME:
             return self._ignore()
-        if not math.isfinite(msg.value):
-            return self._reject("gas_mean", f"value {msg.value}")
-        self._gas_mean = float(msg.value)
+        if not math.isfinite(m["value"]):
+            return self._reject("gas_mean", f"value {m['value']}")
+        self._gas_mean = float(m["value"])
         return True
 
-    def _on_attitude(self, msg: Any) -> bool:
-        rpy = (msg.roll, msg.pitch, msg.yaw)
+    def _on_attitude(self, m: Mapping[str, Any]) -> bool:
+        rpy = (m["roll"], m["pitch"], m["yaw"])
         if not all(math.isfinite(a) for a in rpy):
             return self._reject("attitude", f"roll, pitch, yaw {rpy}")
         self._body_to_ned = _body_to_ned(*rpy)
         return False  # the autopilot's message: it only turns later directions
 
-    def _on_distance_sensor(self, msg: Any) -> bool:
-        if msg.id != NEAREST_SENSOR_ID:
+    def _on_distance_sensor(self, m: Mapping[str, Any]) -> bool:
+        if m["id"] != NEAREST_SENSOR_ID:
             return self._ignore()
-        if msg.orientation != mavlink.MAV_SENSOR_ROTATION_CUSTOM:
-            return self._reject("ranging_orientation", f"orientation {msg.orientation}")
-        if not msg.min_distance < msg.max_distance:
+        if m["orientation"] != mavlink.MAV_SENSOR_ROTATION_CUSTOM:
+            return self._reject("ranging_orientation", f"orientation {m['orientation']}")
+        if not m["min_distance"] < m["max_distance"]:
             return self._reject(
-                "ranging_limits", f"min {msg.min_distance} cm, max {msg.max_distance} cm"
+                "ranging_limits", f"min {m['min_distance']} cm, max {m['max_distance']} cm"
             )
-        distance = msg.current_distance
-        if distance > msg.max_distance:
+        distance = m["current_distance"]
+        if distance > m["max_distance"]:
             self._clearance = math.inf
             self._direction = _frozen(np.zeros(3))
             return True
-        if distance < msg.min_distance:
+        if distance < m["min_distance"]:
             return self._reject("ranging_distance", f"{distance} cm below min_distance")
-        q = np.asarray(msg.quaternion, dtype=np.float64)
+        q = np.asarray(m["quaternion"], dtype=np.float64)
         norm = float(np.linalg.norm(q)) if q.shape == (4,) else math.nan
         if norm == 0.0:
             direction = np.zeros(3)
@@ -556,24 +562,33 @@ class PayloadDecoder:
         self._direction = _frozen(direction)
         return True
 
-    def _on_adsb_vehicle(self, msg: Any) -> bool:
-        ident = int(msg.ICAO_address)
-        if msg.flags & _ADSB_VALID != _ADSB_VALID:
+    def _on_adsb_vehicle(self, m: Mapping[str, Any]) -> bool:
+        ident = int(m["ICAO_address"])
+        if m["flags"] & _ADSB_VALID != _ADSB_VALID:
             # No valid position: the neighbour is out (crashed, landed, lost); forget it.
             self._neighbour_vel.pop(ident, None)
             return self._neighbours.pop(ident, None) is not None
-        if msg.altitude_type != mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC:
-            return self._reject("neighbour_altitude", f"altitude_type {msg.altitude_type}")
-        if not (abs(msg.lat) <= 900_000_000 and abs(msg.lon) <= 1_800_000_000):
-            return self._reject("neighbour_coords", f"lat {msg.lat}, lon {msg.lon} degE7")
-        lla = np.array([[msg.lat * 1e-7, msg.lon * 1e-7, msg.altitude * 1e-3]])
+        if m["altitude_type"] != mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC:
+            return self._reject("neighbour_altitude", f"altitude_type {m['altitude_type']}")
+        if not (abs(m["lat"]) <= 900_000_000 and abs(m["lon"]) <= 1_800_000_000):
+            return self._reject("neighbour_coords", f"lat {m['lat']}, lon {m['lon']} degE7")
+        lla = np.array([[m["lat"] * 1e-7, m["lon"] * 1e-7, m["altitude"] * 1e-3]])
         self._neighbours[ident] = self.frame.to_enu(lla)[0]
-        if msg.flags & _ADSB_VELOCITY == _ADSB_VELOCITY:
-            heading = math.radians(msg.heading / 100.0)
-            hor = msg.hor_velocity / 100.0
+        if m["flags"] & _ADSB_VELOCITY == _ADSB_VELOCITY:
+            heading = math.radians(m["heading"] / 100.0)
+            hor = m["hor_velocity"] / 100.0
             self._neighbour_vel[ident] = np.array(
-                [hor * math.sin(heading), hor * math.cos(heading), msg.ver_velocity / 100.0]
+                [hor * math.sin(heading), hor * math.cos(heading), m["ver_velocity"] / 100.0]
             )
         else:
             self._neighbour_vel.pop(ident, None)
         return True
+
+    _HANDLERS: ClassVar[dict[str, Callable[[PayloadDecoder, Mapping[str, Any]], bool]]] = {
+        "DEBUG_FLOAT_ARRAY": _on_debug_float_array,
+        "NAMED_VALUE_FLOAT": _on_named_value_float,
+        "DISTANCE_SENSOR": _on_distance_sensor,
+        "ATTITUDE": _on_attitude,
+        "ADSB_VEHICLE": _on_adsb_vehicle,
+    }
+    """The payload's messages (docs/payload.md) and their readers."""

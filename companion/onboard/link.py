@@ -37,34 +37,32 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from pymavlink import mavutil
 
+from companion.onboard.modes import ARDUPILOT_MODES, PX4_MODES, Flavour, mode_name
+from companion.onboard.vehicle_state import (
+    PREARM_CHECK,
+    LinkError,
+    StateReader,
+    Telemetry,
+    VehicleState,
+    clock_rate,
+    valid_fix,
+    wait_for_telemetry,
+)
 from missions import Mission
 from swarm_common.geodesy import GeodeticFrame
 from swarm_common.mission import MissionItem, mission_item
 from swarm_common.payload import PayloadDecoder
 
-Flavour = Literal["px4", "ardupilot"]
-
 MAV = mavutil.mavlink
 COMPANION_COMPONENT = MAV.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 VELOCITY_ONLY = 0x0DC7
 """type_mask: ignore position, acceleration, yaw and yaw rate; use velocity."""
-
-ARDUPILOT_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
-PX4_MODES = {  # (main, sub); custom_mode = main << 16 | sub << 24
-    "POSCTL": (3, 0),
-    "OFFBOARD": (6, 0),
-    "AUTO.TAKEOFF": (4, 2),
-    "AUTO.LOITER": (4, 3),
-    "AUTO.RTL": (4, 5),
-    "AUTO.LAND": (4, 6),
-}
 
 STREAMS_HZ = {
     "GLOBAL_POSITION_INT": 10.0,
@@ -109,9 +107,6 @@ _INT_PARAM_FORMATS = {
 
 log = logging.getLogger("companion.onboard.link")
 
-PREARM_CHECK = 0x10000000
-"""SYS_STATUS sensor bit MAV_SYS_STATUS_PREARM_CHECK: the autopilot's pre-arm checks pass."""
-
 RETRYABLE_RESULTS = frozenset({MAV.MAV_RESULT_TEMPORARILY_REJECTED, MAV.MAV_RESULT_FAILED})
 """MAV_RESULTs that mean "not now": ArduPilot answers an ARM before its position estimate
 with FAILED, PX4 a failed preflight check with TEMPORARILY_REJECTED. DENIED, UNSUPPORTED
@@ -133,10 +128,6 @@ __all__ = [
 ]
 
 
-class LinkError(RuntimeError):
-    """The autopilot did not answer, refused, or the link is gone."""
-
-
 class CommandRefused(LinkError):
     """The autopilot answered a command with a MAV_RESULT other than ACCEPTED."""
 
@@ -149,92 +140,6 @@ class CommandRefused(LinkError):
     def retryable(self) -> bool:
         """The autopilot may accept it later (FAILED, TEMPORARILY_REJECTED)."""
         return self.result in RETRYABLE_RESULTS
-
-
-def valid_fix(lat_deg: float, lon_deg: float) -> bool:
-    """A reported position is a position: ArduPilot streams GLOBAL_POSITION_INT at
-    lat = lon = 0 until its GPS is found (MAVLINK_NOTES); (0, 0) is no position."""
-    return math.isfinite(lat_deg) and math.isfinite(lon_deg) and (lat_deg, lon_deg) != (0, 0)
-
-
-def mode_name(flavour: Flavour, custom_mode: int) -> str:
-    """The mode's name (``GUIDED``, ``OFFBOARD``, ``AUTO.LOITER``) or ``MODE(<n>)``."""
-    if flavour == "ardupilot":
-        for name, number in ARDUPILOT_MODES.items():
-            if number == custom_mode:
-                return name
-    else:
-        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        for name, (m, s) in PX4_MODES.items():
-            if m == main and (s == sub or m != 4):
-                return name
-    return f"MODE({custom_mode})"
-
-
-@dataclass(frozen=True)
-class Telemetry:
-    """What the link knows about the vehicle at one instant. Positions in mission ENU."""
-
-    received_wall: float
-    """time.monotonic() of the latest position (0 before the first)."""
-    time_boot_ms: int
-    """Vehicle clock of the latest position, ms."""
-    pos_enu: np.ndarray | None
-    """(3,) metres in the mission's local ENU frame (from GLOBAL_POSITION_INT)."""
-    vel_enu: np.ndarray | None
-    """(3,) m/s."""
-    relative_alt: float | None
-    """Metres above home."""
-    home_set: bool
-    home_amsl: float | None
-    """Home altitude above mean sea level, metres (from HOME_POSITION)."""
-    armed: bool
-    custom_mode: int
-    mode: str
-    landed_state: int
-    """MAV_LANDED_STATE (0 unknown, 1 on ground, 2 in air, 3 taking off, 4 landing)."""
-    battery_remaining: int | None
-    """Percent, or None when unknown."""
-    heartbeat_wall: float
-    """time.monotonic() of the latest autopilot HEARTBEAT."""
-    gas: np.ndarray | None
-    """(k,) latest gas readings."""
-    gas_time_usec: int | None
-    nearest_offset: np.ndarray | None
-    """(3,) ENU from the body centre to the nearest object's surface (zeros: none)."""
-    nearest_clearance: float | None
-    neighbours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    """(m, 3) ENU positions of the other swarm members heard."""
-    neighbour_velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    """(m, 3) their ENU velocities, m/s, in ``neighbours`` order (zeros where not reported)."""
-    statustext: tuple[str, ...] = ()
-    prearm_ok: bool | None = None
-    """The autopilot's pre-arm checks pass (SYS_STATUS bit ``PREARM_CHECK``); None when it
-    does not report them (no SYS_STATUS yet, or the bit not present)."""
-
-
-def clock_rate(points: list[tuple[float, int]]) -> float:
-    """Vehicle seconds per wall second from (time.monotonic(), time_boot_ms) samples, 1.0
-    until they span 0.2 s; clamped to [0.01, 1000]."""
-    if len(points) < 2 or points[-1][0] - points[0][0] < 0.2:
-        return 1.0
-    rate = (points[-1][1] - points[0][1]) / 1000.0 / (points[-1][0] - points[0][0])
-    return float(min(max(rate, 0.01), 1000.0))
-
-
-def wait_for_telemetry(
-    link: VehicleLink, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
-) -> Telemetry:
-    """Poll ``link``'s telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``
-    vehicle seconds (and at least one wall second)."""
-    start = time.monotonic()
-    while True:
-        tel = link.telemetry()
-        if predicate(tel):
-            return tel
-        if link.vehicle_seconds_since(start) > vehicle_s and time.monotonic() - start > 1.0:
-            raise LinkError(f"{what}: not within {vehicle_s:g} vehicle seconds")
-        time.sleep(0.01)
 
 
 class VehicleLink(Protocol):
@@ -272,98 +177,7 @@ class VehicleLink(Protocol):
     def close(self) -> None: ...
 
 
-class LinkState:
-    """The vehicle state a link's receiver keeps, under one lock, and what both links
-    hand out of it: the ``Telemetry`` snapshot, the position wait and the telemetry poll.
-
-    A link calls ``LinkState.__init__`` and fills the fields from whatever it receives
-    (pymavlink messages, MAVSDK plugin streams); ``_mode_name`` says how it names modes.
-    """
-
-    def __init__(self) -> None:
-        self._state_lock = threading.Lock()
-        self._position_cond = threading.Condition(self._state_lock)
-        self.decoder: PayloadDecoder | None = None
-        self._pos: np.ndarray | None = None
-        self._vel: np.ndarray | None = None
-        self._rel_alt: float | None = None
-        self._received = 0.0
-        self._boot_ms = 0
-        self._home = False
-        self._home_amsl: float | None = None
-        self._armed = False
-        self._custom_mode = 0
-        self._landed = 0
-        self._battery: int | None = None
-        self._heartbeat = 0.0
-        self._texts: list[str] = []
-        self._prearm: bool | None = None
-
-    flavour: Flavour | None
-    """ardupilot or px4 once the autopilot's HEARTBEAT is seen (set by the link)."""
-
-    def _mode_name(self) -> str:
-        raise NotImplementedError
-
-    @property
-    def control_mode(self) -> str:
-        """The mode in which the autopilot flies the companion's setpoints."""
-        return "OFFBOARD" if self.flavour == "px4" else "GUIDED"
-
-    def in_control_mode(self, tel: Telemetry) -> bool:
-        return tel.mode == self.control_mode
-
-    def telemetry(self) -> Telemetry:
-        dec = self.decoder
-        with self._state_lock:
-            return Telemetry(
-                received_wall=self._received,
-                time_boot_ms=self._boot_ms,
-                pos_enu=None if self._pos is None else self._pos.copy(),
-                vel_enu=None if self._vel is None else self._vel.copy(),
-                relative_alt=self._rel_alt,
-                home_set=self._home,
-                home_amsl=self._home_amsl,
-                armed=self._armed,
-                custom_mode=self._custom_mode,
-                mode=self._mode_name(),
-                landed_state=self._landed,
-                battery_remaining=self._battery,
-                heartbeat_wall=self._heartbeat,
-                gas=None if dec is None or dec.gas is None else np.array(dec.gas),
-                gas_time_usec=None if dec is None else dec.gas_time_usec,
-                nearest_offset=None
-                if dec is None or dec.nearest_offset is None
-                else np.array(dec.nearest_offset),
-                nearest_clearance=None if dec is None else dec.nearest_clearance,
-                neighbours=np.zeros((0, 3)) if dec is None else np.array(dec.neighbours),
-                neighbour_velocities=np.zeros((0, 3))
-                if dec is None
-                else np.array(dec.neighbour_velocities),
-                statustext=tuple(self._texts[-20:]),
-                prearm_ok=self._prearm,
-            )
-
-    def wait_position(self, after_ms: int, timeout: float) -> bool:
-        """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or
-        ``timeout`` wall seconds passed (False). Wakes the moment the position is taken."""
-        with self._position_cond:
-            return self._position_cond.wait_for(lambda: self._boot_ms >= after_ms, timeout)
-
-    def wait_until(
-        self, what: str, predicate: Callable[[Telemetry], bool], vehicle_s: float
-    ) -> Telemetry:
-        """Poll telemetry until ``predicate`` holds; ``LinkError`` after ``vehicle_s``."""
-        return wait_for_telemetry(self, what, predicate, vehicle_s)  # type: ignore[arg-type]
-
-    def _take_sys_status(self, present: int, health: int, battery_remaining: int) -> None:
-        """SYS_STATUS (under the state lock): battery and the pre-arm check."""
-        if battery_remaining >= 0:
-            self._battery = int(battery_remaining)
-        self._prearm = bool(health & PREARM_CHECK) if present & PREARM_CHECK else None
-
-
-class MavlinkLink(LinkState):
+class MavlinkLink(StateReader):
     """One pymavlink connection to one autopilot, with a receiver and a heartbeat thread."""
 
     def __init__(
@@ -402,7 +216,9 @@ class MavlinkLink(LinkState):
                 )
             self._conn.setup_signing(key, sign_outgoing=True)
         self._send_lock = threading.Lock()
-        LinkState.__init__(self)
+        self.state = VehicleState()
+        self._exchange_lock = threading.Lock()
+        """Guards the request/answer bookkeeping (ACKs, parameter and mission waits)."""
         self._acks: dict[int, tuple[threading.Event, list[int]]] = {}
         self._param_waits: dict[str, tuple[threading.Event, list[tuple[float, int]]]] = {}
         self._mission_inbox: queue.Queue[Any] | None = None
@@ -411,7 +227,6 @@ class MavlinkLink(LinkState):
         self.target_system = target_system
         self.flavour: Flavour | None = None
         self.mav_type: int | None = None
-        self._clock: list[tuple[float, int]] = []
         self.bad_frames = 0
         self.send_errors = 0
         self.messages = 0
@@ -457,18 +272,11 @@ class MavlinkLink(LinkState):
     @property
     def speedup(self) -> float:
         """Vehicle seconds per wall second, from the last ~5 s of positions (1 before)."""
-        with self._state_lock:
-            pts = list(self._clock)
-        return clock_rate(pts)
+        return self.state.speedup()
 
     def vehicle_seconds_since(self, wall: float) -> float:
         """Vehicle seconds elapsed since ``wall`` (a time.monotonic() value)."""
         return (time.monotonic() - wall) * self.speedup
-
-    # -- telemetry --------------------------------------------------------------------
-
-    def _mode_name(self) -> str:
-        return mode_name(self.flavour or "ardupilot", self._custom_mode)
 
     # -- commands ---------------------------------------------------------------------
 
@@ -482,7 +290,7 @@ class MavlinkLink(LinkState):
         p = list(params) + [0.0] * (7 - len(params))
         event = threading.Event()
         box: list[int] = []
-        with self._state_lock:
+        with self._exchange_lock:
             self._acks[cmd] = (event, box)
         try:
             for attempt in range(retries + 1):
@@ -492,7 +300,7 @@ class MavlinkLink(LinkState):
             else:
                 raise LinkError(f"command {cmd}: no COMMAND_ACK from the autopilot")
         finally:
-            with self._state_lock:
+            with self._exchange_lock:
                 self._acks.pop(cmd, None)
         result = box[0]
         if check and result != MAV.MAV_RESULT_ACCEPTED:
@@ -535,8 +343,7 @@ class MavlinkLink(LinkState):
     def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
         """One velocity setpoint, LOCAL_NED frame, velocity-only type_mask."""
         ve, vn, vu = (float(v) for v in vel_enu)
-        with self._state_lock:  # only the clock; not a whole Telemetry snapshot per setpoint
-            boot_ms = self._boot_ms
+        boot_ms = self.state.boot_ms  # only the clock; not a whole snapshot per setpoint
         self._send(
             "set_position_target_local_ned_send",
             boot_ms & 0xFFFFFFFF,
@@ -603,14 +410,14 @@ class MavlinkLink(LinkState):
         (value, MAV_PARAM_TYPE). Without the wanted value, the last one heard is returned."""
         event = threading.Event()
         box: list[tuple[float, int]] = []
-        with self._state_lock:
+        with self._exchange_lock:
             self._param_waits[name] = (event, box)
         try:
             for _ in range(retries + 1):
                 send()
                 end = time.monotonic() + timeout
                 while event.wait(max(0.0, end - time.monotonic())):
-                    with self._state_lock:
+                    with self._exchange_lock:
                         got = box[-1]
                         event.clear()
                     if want is None or _same_param(got[0], want):
@@ -619,7 +426,7 @@ class MavlinkLink(LinkState):
                 return box[-1]
             raise LinkError(f"parameter {name}: no PARAM_VALUE from the autopilot (no such name?)")
         finally:
-            with self._state_lock:
+            with self._exchange_lock:
                 self._param_waits.pop(name, None)
 
     def _encode_param(self, value: float, kind: int) -> float:
@@ -744,18 +551,18 @@ class MavlinkLink(LinkState):
 
     def _open_mission_inbox(self) -> queue.Queue[Any]:
         inbox: queue.Queue[Any] = queue.Queue()
-        with self._state_lock:
+        with self._exchange_lock:
             if self._mission_inbox is not None:
                 raise LinkError("a mission transfer is already running on this link")
             self._mission_inbox = inbox
         return inbox
 
     def _close_mission_inbox(self) -> None:
-        with self._state_lock:
+        with self._exchange_lock:
             self._mission_inbox = None
 
     def _on_param_value(self, msg: Any) -> None:
-        """PARAM_VALUE (under the state lock): to whoever waits for that name."""
+        """PARAM_VALUE (under the exchange lock): to whoever waits for that name."""
         waiting = self._param_waits.get(str(msg.param_id))
         if waiting is not None:
             kind = int(msg.param_type)
@@ -763,7 +570,7 @@ class MavlinkLink(LinkState):
             waiting[0].set()
 
     def _on_mission_reply(self, msg: Any) -> None:
-        """A MISSION_* message (under the state lock): to the running transfer, if it is
+        """A MISSION_* message (under the exchange lock): to the running transfer, if it is
         addressed to the companion (not to a ground station's transfer beside it)."""
         inbox = self._mission_inbox
         to_us = msg.target_system in (0, self._conn.mav.srcSystem) and msg.target_component in (
@@ -828,63 +635,67 @@ class MavlinkLink(LinkState):
             return
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         if kind == "HEARTBEAT":
-            if comp != 1 or msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
-                return
-            if self.target_system is None:
-                self.target_system = src
-            if src != self.target_system:
-                return
-            with self._state_lock:
-                if self.flavour is None:
-                    self.flavour = "px4" if msg.autopilot == MAV.MAV_AUTOPILOT_PX4 else "ardupilot"
-                    self.mav_type = msg.type
-                    self._conn.mav.srcSystem = src  # the companion shares its vehicle's id
-                    self.decoder = PayloadDecoder(self.frame, system_id=src)
-                self._heartbeat = time.monotonic()
-                self._armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
-                if msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                    self._custom_mode = msg.custom_mode
+            self._on_heartbeat(msg, src, comp)
             return
         if self.target_system is None or src != self.target_system:
             return
-        if self.decoder is not None and self.decoder.handle(msg):
+        state = self.state
+        if state.take_payload_message(msg):
             return
-        with self._state_lock:
-            if kind == "GLOBAL_POSITION_INT":
-                now = time.monotonic()
-                lla = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-                if valid_fix(lla[0], lla[1]):  # before the GPS: only the clock
-                    self._pos = self.frame.to_enu([lla])[0]
-                    self._vel = np.array([msg.vy, msg.vx, -msg.vz], dtype=np.float64) / 100.0
-                    self._rel_alt = msg.relative_alt * 1e-3
-                    self._received = now
-                self._boot_ms = int(msg.time_boot_ms)
-                self._clock.append((now, self._boot_ms))
-                self._position_cond.notify_all()
-                while len(self._clock) > 2 and now - self._clock[0][0] > 5.0:
-                    self._clock.pop(0)
-            elif kind == "HOME_POSITION":
-                self._home = True
-                self._home_amsl = msg.altitude * 1e-3
-            elif kind == "EXTENDED_SYS_STATE":
-                self._landed = int(msg.landed_state)
-            elif kind == "SYS_STATUS":
-                self._take_sys_status(
-                    msg.onboard_control_sensors_present,
-                    msg.onboard_control_sensors_health,
-                    msg.battery_remaining,
+        if kind == "GLOBAL_POSITION_INT":
+            now = time.monotonic()
+            lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
+            if valid_fix(lat, lon):
+                state.take_position(
+                    now,
+                    self.frame.to_enu([(lat, lon, msg.alt * 1e-3)])[0],
+                    msg.relative_alt * 1e-3,
+                    np.array([msg.vy, msg.vx, -msg.vz], dtype=np.float64) / 100.0,
+                    int(msg.time_boot_ms),
                 )
-            elif kind == "STATUSTEXT":
-                self._texts.append(str(msg.text))
-            elif kind == "PARAM_VALUE":
-                self._on_param_value(msg)
-            elif kind in MISSION_REPLIES:
-                self._on_mission_reply(msg)
-            elif kind == "COMMAND_ACK":
-                waiting = self._acks.get(int(msg.command))
-                if waiting is not None and msg.result != MAV.MAV_RESULT_IN_PROGRESS:
-                    waiting[1].append(int(msg.result))
-                    waiting[0].set()
+            else:  # before the GPS: only the clock
+                state.take_clock(now, int(msg.time_boot_ms))
+        elif kind == "HOME_POSITION":
+            state.take_home(msg.altitude * 1e-3)
+        elif kind == "EXTENDED_SYS_STATE":
+            state.take_landed(int(msg.landed_state))
+        elif kind == "SYS_STATUS":
+            state.take_sys_status(
+                msg.onboard_control_sensors_present,
+                msg.onboard_control_sensors_health,
+                msg.battery_remaining,
+            )
+        elif kind == "STATUSTEXT":
+            state.take_text(str(msg.text))
+        elif kind in ANSWERS:
+            with self._exchange_lock:
+                ANSWERS[kind](self, msg)
+
+    def _on_heartbeat(self, msg: Any, src: int, comp: int) -> None:
+        if comp != 1 or msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
+            return
+        if self.target_system is None:
+            self.target_system = src
+        if src != self.target_system:
+            return
+        if self.flavour is None:
+            flavour: Flavour = "px4" if msg.autopilot == MAV.MAV_AUTOPILOT_PX4 else "ardupilot"
+            self.mav_type = msg.type
+            self._conn.mav.srcSystem = src  # the companion shares its vehicle's id
+            self.state.attach(flavour, PayloadDecoder(self.frame, system_id=src))
+            self.flavour = flavour  # last: callers poll it
+        custom = msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        self.state.take_heartbeat(
+            time.monotonic(),
+            armed=bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED),
+            custom_mode=int(msg.custom_mode) if custom else None,
+        )
+
+    def _on_command_ack(self, msg: Any) -> None:
+        waiting = self._acks.get(int(msg.command))
+        if waiting is not None and msg.result != MAV.MAV_RESULT_IN_PROGRESS:
+            waiting[1].append(int(msg.result))
+            waiting[0].set()
 
 
 def _same_param(got: float, want: float) -> bool:
@@ -896,3 +707,11 @@ def _mission_result(result: int) -> str:
     """MAV_MISSION_RESULT's name (``MAV_MISSION_INVALID_PARAM1``) or its number."""
     entry = MAV.enums["MAV_MISSION_RESULT"].get(result)
     return f"{entry.name} ({result})" if entry is not None else f"MAV_MISSION_RESULT {result}"
+
+
+ANSWERS: dict[str, Callable[[MavlinkLink, Any], None]] = {
+    "PARAM_VALUE": MavlinkLink._on_param_value,
+    "COMMAND_ACK": MavlinkLink._on_command_ack,
+    **dict.fromkeys(MISSION_REPLIES, MavlinkLink._on_mission_reply),
+}
+"""The autopilot's answers to the companion's requests, and who takes each."""

@@ -82,17 +82,13 @@ import numpy as np
 
 from companion.onboard.link import (
     ARDUPILOT_DATA_STREAMS,
-    ARDUPILOT_MODES,
     MAV,
-    PX4_MODES,
     CommandRefused,
-    Flavour,
     LinkError,
-    LinkState,
     MissionItem,
-    clock_rate,
-    valid_fix,
 )
+from companion.onboard.modes import ARDUPILOT_MODES, Flavour, custom_mode_of, flight_mode_name
+from companion.onboard.vehicle_state import StateReader, VehicleState, valid_fix
 from missions import Mission
 from swarm_common.geodesy import GeodeticFrame
 from swarm_common.mission import mission_item
@@ -126,38 +122,6 @@ RAW_MESSAGES = (
 payload (docs/payload.md; ATTITUDE turns the nearest-object direction), and SYS_STATUS for
 the pre-arm check (MAVSDK's own ``health`` does not say why it is not armable)."""
 
-# MAVSDK FlightMode (by name) -> our mode names, per flavour.
-_PX4_FROM_MAVSDK = {
-    "READY": "AUTO.READY",
-    "TAKEOFF": "AUTO.TAKEOFF",
-    "HOLD": "AUTO.LOITER",
-    "MISSION": "AUTO.MISSION",
-    "RETURN_TO_LAUNCH": "AUTO.RTL",
-    "LAND": "AUTO.LAND",
-    "OFFBOARD": "OFFBOARD",
-    "FOLLOW_ME": "AUTO.FOLLOW_TARGET",
-    "MANUAL": "MANUAL",
-    "ALTCTL": "ALTCTL",
-    "POSCTL": "POSCTL",
-    "ACRO": "ACRO",
-    "STABILIZED": "STABILIZED",
-    "RATTITUDE": "RATTITUDE",
-}
-_ARDUPILOT_FROM_MAVSDK = {
-    "OFFBOARD": "GUIDED",
-    "HOLD": "LOITER",
-    "RETURN_TO_LAUNCH": "RTL",
-    "LAND": "LAND",
-    "MISSION": "AUTO",
-    "TAKEOFF": "GUIDED",
-    "FOLLOW_ME": "FOLLOW",
-    "MANUAL": "STABILIZE",
-    "STABILIZED": "STABILIZE",
-    "ALTCTL": "ALT_HOLD",
-    "POSCTL": "POSHOLD",
-    "ACRO": "ACRO",
-}
-
 _MAV_TYPE_OF_VEHICLE = {"MULTICOPTER": 2, "FIXED_WING": 1, "ROVER": 10, "SUBMARINE": 12}
 """MAVSDK's Vehicle -> a MAV_TYPE, used only until the raw HEARTBEAT gives the real one."""
 
@@ -176,41 +140,16 @@ def _direct_message(name: str, target: int, fields: Mapping[str, float]) -> Any:
     )
 
 
-def flight_mode_name(flavour: Flavour, flight_mode: str) -> str:
-    """Our name of the mode MAVSDK calls ``flight_mode`` (a ``FlightMode`` member's name)."""
-    table = _PX4_FROM_MAVSDK if flavour == "px4" else _ARDUPILOT_FROM_MAVSDK
-    return table.get(flight_mode, flight_mode)
-
-
-def _custom_mode_of(flavour: Flavour, name: str) -> int:
-    if flavour == "ardupilot":
-        return ARDUPILOT_MODES.get(name, 0)
-    main, sub = PX4_MODES.get(name, (0, 0))
-    return main << 16 | sub << 24
-
-
-class _Raw:
-    """A MavlinkDirect message as the attribute object ``PayloadDecoder.handle`` reads."""
-
-    def __init__(self, message: Any) -> None:
-        self._type = str(message.message_name)
-        self._src = int(message.system_id)
-        fields = json.loads(message.fields_json)
-        for key, value in fields.items():
-            if isinstance(value, list):
-                value = [math.nan if v is None else v for v in value]
-            elif value is None:
-                value = math.nan
-            setattr(self, key, value)
-
-    def __getattr__(self, name: str) -> Any:  # the message's fields, set in __init__
-        raise AttributeError(f"{self.__dict__.get('_type')} has no field {name}")
-
-    def get_type(self) -> str:
-        return self._type
-
-    def get_srcSystem(self) -> int:  # pymavlink's name
-        return self._src
+def raw_fields(message: Any) -> dict[str, Any]:
+    """A MavlinkDirect message's fields by their MAVLink names, NaN back in place of the
+    JSON ``null`` it arrives as."""
+    fields: dict[str, Any] = json.loads(message.fields_json)
+    for key, value in fields.items():
+        if isinstance(value, list):
+            fields[key] = [math.nan if v is None else v for v in value]
+        elif value is None:
+            fields[key] = math.nan
+    return fields
 
 
 def _forward_mavsdk_logs() -> None:
@@ -238,7 +177,7 @@ def _forward_mavsdk_logs() -> None:
     _log_forwarding = True
 
 
-class MavsdkLink(LinkState):
+class MavsdkLink(StateReader):
     """One MAVSDK connection to one autopilot, driven from synchronous code.
 
     ``url``: a MAVSDK connection URL (``udpin://127.0.0.1:14540`` for PX4 SITL,
@@ -292,13 +231,13 @@ class MavsdkLink(LinkState):
         """How often the caller went quiet outside the control mode and the link replaced
         the offboard plugin to end MAVSDK's re-sending without a mode change."""
 
-        LinkState.__init__(self)
+        self.state = VehicleState()
         self._t0 = time.monotonic()
         self._raw_clock = False
-        self._clock: list[tuple[float, int]] = []
-        self._mode = "UNKNOWN"
-        self._raw_custom_mode: int | None = None
+        """GLOBAL_POSITION_INT's time_boot_ms arrives (raw messages): the vehicle's clock."""
         self._connected = False
+        """MAVSDK's connection state (the loop's own: only the loop reads and writes it)."""
+        self._setpoint_lock = threading.Lock()
 
         # Setpoints: the newest from the caller, handed to the sender task.
         self._setpoint: np.ndarray | None = None
@@ -422,9 +361,8 @@ class MavsdkLink(LinkState):
         self._action = ActionAsync(system)
         self._offboard = OffboardAsync(system)
         self._param = ParamAsync(system)
-        with self._state_lock:
-            self._connected = bool(await system.is_connected())
-            self._heartbeat = time.monotonic()
+        self._connected = bool(await system.is_connected())
+        self.state.take_heartbeat(time.monotonic())
         self._setpoint_event = asyncio.Event()
         tel = self._telemetry
         spawn = self._spawn
@@ -446,7 +384,7 @@ class MavsdkLink(LinkState):
             except (ImportError, RuntimeError, ValueError) as err:
                 log.warning("no MavlinkDirect (%s): no gas, no vehicle clock", err)
             else:
-                self.decoder = PayloadDecoder(self.frame, system_id=self.target_system)
+                self.state.attach(None, PayloadDecoder(self.frame, system_id=self.target_system))
                 for name in RAW_MESSAGES:
                     spawn(f"raw {name}", self._direct.subscribe_message(name), self._on_raw)
                 self.raw_messages = True
@@ -455,6 +393,7 @@ class MavsdkLink(LinkState):
         flavour: Flavour = "px4" if getattr(autopilot, "name", "") == "PX4" else "ardupilot"
         if self._setpoint_timeout_arg is None:
             self.setpoint_timeout_s = 1.0 if flavour == "px4" else 3.0
+        self.state.attach(flavour, None)
         self.flavour = flavour
 
     def _spawn(self, what: str, stream: AsyncIterator[Any], handle: Callable[[Any], None]) -> None:
@@ -513,116 +452,88 @@ class MavsdkLink(LinkState):
     def _alive(self) -> None:
         """Any update while connected: the fallback heartbeat time (no raw HEARTBEAT)."""
         if not self.raw_messages and self._connected:
-            self._heartbeat = time.monotonic()
+            self.state.take_heartbeat(time.monotonic())
 
     def _on_position(self, p: Any) -> None:
         lla = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m)
         if not all(math.isfinite(v) for v in lla) or not valid_fix(lla[0], lla[1]):
             return
-        pos = self.frame.to_enu([lla])[0]
         now = time.monotonic()
-        speedup = self.speedup  # takes the lock itself
-        with self._position_cond:
-            self._pos = pos
-            self._rel_alt = float(p.relative_altitude_m)
-            self._received = now
-            if not self._raw_clock:
-                self._boot_ms = int((now - self._t0) * speedup * 1000.0)
-            self._alive()
-            self._position_cond.notify_all()
+        synthetic = None  # without raw messages, the clock is wall time x speedup
+        if not self._raw_clock:
+            synthetic = int((now - self._t0) * self.speedup * 1000.0)
+        pos = self.frame.to_enu([lla])[0]
+        rel_alt = float(p.relative_altitude_m)
+        self.state.take_position(now, pos, rel_alt, boot_ms=synthetic, clock_sample=False)
+        self._alive()
 
     def _on_velocity(self, v: Any) -> None:
-        vel = np.array([v.east_m_s, v.north_m_s, -v.down_m_s], dtype=np.float64)
-        with self._state_lock:
-            self._vel = vel
-            self._alive()
+        self.state.take_velocity(np.array([v.east_m_s, v.north_m_s, -v.down_m_s], dtype=float))
+        self._alive()
 
     def _on_armed(self, armed: Any) -> None:
-        with self._state_lock:
-            self._armed = bool(armed)
-            self._alive()
+        self.state.take_armed(bool(armed))
+        self._alive()
 
     def _on_flight_mode(self, mode: Any) -> None:
         flavour = self.flavour or "ardupilot"
         name = flight_mode_name(flavour, getattr(mode, "name", str(mode)))
-        with self._state_lock:
-            self._mode = name
-            if self._raw_custom_mode is None:
-                self._custom_mode = _custom_mode_of(flavour, name)
-            self._alive()
+        self.state.take_mode(name, custom_mode_of(flavour, name))
+        self._alive()
 
     def _on_landed(self, state: Any) -> None:
-        with self._state_lock:
-            self._landed = int(state)
-            self._alive()
+        self.state.take_landed(int(state))
+        self._alive()
 
     def _on_battery(self, battery: Any) -> None:
         pct = float(battery.remaining_percent)
-        with self._state_lock:
-            self._battery = round(pct) if math.isfinite(pct) and pct >= 0 else None
-            self._alive()
+        self.state.take_battery(round(pct) if math.isfinite(pct) and pct >= 0 else None)
+        self._alive()
 
     def _on_home(self, home: Any) -> None:
-        if not math.isfinite(home.absolute_altitude_m):
-            return
-        with self._state_lock:
-            self._home = True
-            self._home_amsl = float(home.absolute_altitude_m)
+        if math.isfinite(home.absolute_altitude_m):
+            self.state.take_home(float(home.absolute_altitude_m))
 
     def _on_health(self, ok: Any) -> None:
         self.health_all_ok = bool(ok)
 
     def _on_status_text(self, text: Any) -> None:
-        with self._state_lock:
-            self._texts.append(str(text.text))
-            del self._texts[:-50]
+        self.state.take_text(str(text.text))
 
     def _on_connected(self, connected: Any) -> None:
-        with self._state_lock:
-            self._connected = bool(connected)
-            if connected and not self.raw_messages:
-                self._heartbeat = time.monotonic()
+        self._connected = bool(connected)
+        if connected and not self.raw_messages:
+            self.state.take_heartbeat(time.monotonic())
         if not connected:
             log.warning("MAVSDK: the vehicle is disconnected")
 
     def _on_raw(self, message: Any) -> None:
-        if int(message.system_id) != self.target_system:
+        """A MavlinkDirect message: its fields as a dict (``raw_fields``), never a fake
+        pymavlink message."""
+        src = int(message.system_id)
+        if src != self.target_system:
             return
-        msg = _Raw(message)
-        kind = msg.get_type()
+        kind = str(message.message_name)
+        fields = raw_fields(message)
         if kind == "HEARTBEAT":
-            if int(message.component_id) != 1 or msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
+            if int(message.component_id) != 1 or fields["autopilot"] == MAV.MAV_AUTOPILOT_INVALID:
                 return
-            with self._state_lock:
-                self._heartbeat = time.monotonic()
-                if self.mav_type is None:
-                    self.mav_type = int(msg.type)
-                if msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                    self._raw_custom_mode = int(msg.custom_mode)
-                    self._custom_mode = self._raw_custom_mode
-            return
-        if kind == "GLOBAL_POSITION_INT":
-            now = time.monotonic()
-            with self._position_cond:
-                self._raw_clock = True
-                self._boot_ms = int(msg.time_boot_ms)
-                self._clock.append((now, self._boot_ms))
-                while len(self._clock) > 2 and now - self._clock[0][0] > 5.0:
-                    self._clock.pop(0)
-                self._position_cond.notify_all()
-            return
-        if kind == "SYS_STATUS":
-            with self._state_lock:
-                self._take_sys_status(
-                    int(msg.onboard_control_sensors_present),
-                    int(msg.onboard_control_sensors_health),
-                    -1,  # the battery comes from MAVSDK's battery plugin
-                )
-            return
-        decoder = self.decoder
-        if decoder is not None:
-            with self._state_lock:
-                decoder.handle(msg)
+            if self.mav_type is None:
+                self.mav_type = int(fields["type"])
+            custom = int(fields["base_mode"]) & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            mode = int(fields["custom_mode"]) if custom else None
+            self.state.take_heartbeat(time.monotonic(), custom_mode=mode)
+        elif kind == "GLOBAL_POSITION_INT":
+            self._raw_clock = True
+            self.state.take_clock(time.monotonic(), int(fields["time_boot_ms"]))
+        elif kind == "SYS_STATUS":
+            self.state.take_sys_status(
+                int(fields["onboard_control_sensors_present"]),
+                int(fields["onboard_control_sensors_health"]),
+                -1,  # the battery comes from MAVSDK's battery plugin
+            )
+        else:
+            self.state.take_payload(kind, src, fields)
 
     # -- the vehicle clock ------------------------------------------------------------
 
@@ -632,9 +543,7 @@ class MavsdkLink(LinkState):
         GLOBAL_POSITION_INT times (raw messages), else 1.0."""
         if self._fixed_speedup is not None:
             return self._fixed_speedup
-        with self._state_lock:
-            pts = list(self._clock)
-        return clock_rate(pts)
+        return self.state.speedup()
 
     @property
     def has_vehicle_clock(self) -> bool:
@@ -644,11 +553,6 @@ class MavsdkLink(LinkState):
     def vehicle_seconds_since(self, wall: float) -> float:
         """Vehicle seconds elapsed since ``wall`` (a time.monotonic() value)."""
         return (time.monotonic() - wall) * self.speedup
-
-    # -- telemetry --------------------------------------------------------------------
-
-    def _mode_name(self) -> str:
-        return self._mode
 
     # -- commands ---------------------------------------------------------------------
 
@@ -867,10 +771,11 @@ class MavsdkLink(LinkState):
         raises (a closed or broken link counts it in ``send_errors``)."""
         v = np.asarray(vel_enu, dtype=np.float64).reshape(3).copy()
         event = self._setpoint_event
-        with self._state_lock:
+        boot_ms = self.state.boot_ms
+        with self._setpoint_lock:
             self._setpoint = v
             self._setpoint_wall = time.monotonic()
-            self._setpoint_boot_ms = self._boot_ms
+            self._setpoint_boot_ms = boot_ms
         if event is None or self._closed:
             self.send_errors += 1
             return
@@ -892,7 +797,7 @@ class MavsdkLink(LinkState):
                 await self._watchdog()
                 continue
             event.clear()
-            with self._state_lock:
+            with self._setpoint_lock:
                 v = self._setpoint
             if v is None:
                 continue
@@ -911,9 +816,10 @@ class MavsdkLink(LinkState):
         """The caller went quiet: stop MAVSDK's re-sending while the vehicle still flies it."""
         if self.setpoint_timeout_s is None or not self._streaming:
             return
-        with self._state_lock:
-            last, last_ms, now_ms = self._setpoint_wall, self._setpoint_boot_ms, self._boot_ms
-            in_control = self._mode == self.control_mode
+        with self._setpoint_lock:
+            last, last_ms = self._setpoint_wall, self._setpoint_boot_ms
+        now_ms = self.state.boot_ms
+        in_control = self.state.mode == self.control_mode
         if not last:
             return
         # On the vehicle's own clock when there is one, as its failsafe would judge it.

@@ -26,7 +26,7 @@ pytest.importorskip("mavsdk.asyncio", reason="needs MAVSDK-Python 4.x (native bi
 from companion.core.actions import DIRECTIONS
 from companion.onboard.agent import Agent, FlyOptions
 from companion.onboard.link import Telemetry
-from companion.onboard.link_mavsdk import MavsdkLink, _Raw, flight_mode_name
+from companion.onboard.link_mavsdk import MavsdkLink, flight_mode_name, raw_fields
 from missions import Mission, load_mission
 from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
 
@@ -293,20 +293,42 @@ def test_flight_modes_map_back_to_the_pymavlink_links_names() -> None:
     assert flight_mode_name("px4", "LAND") == "AUTO.LAND"
 
 
-def test_a_mavlink_direct_message_reads_as_the_payload_decoder_wants() -> None:
-    class Message:
-        message_name = "DEBUG_FLOAT_ARRAY"
-        system_id = 3
-        component_id = 1
-        fields_json = json.dumps(
-            {"array_id": 1, "name": "GAS", "time_usec": 5, "data": [0.5, 0.25, None, None]}
-        )
+def test_a_mavlink_direct_message_decodes_as_the_same_message_through_pymavlink() -> None:
+    # MavlinkDirect hands a message over as JSON, NaN as null; its fields go to the payload
+    # decoder as they are (no imitation of a pymavlink message) and read the same.
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    raw = _Raw(Message())
-    assert raw.get_type() == "DEBUG_FLOAT_ARRAY" and raw.get_srcSystem() == 3
-    assert raw.name == "GAS" and raw.time_usec == 5
-    data = raw.data
-    assert data[:2] == [0.5, 0.25] and all(math.isnan(v) for v in data[2:])
+    from swarm_common.geodesy import GeodeticFrame
+    from swarm_common.payload import PayloadDecoder, encode_gas
+
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    sent = encode_gas(mav, [0.5, 0.25, 0.125, 1.0], time_usec=5)
+    frame = GeodeticFrame(36.3725, 127.3620, 60.0)
+    direct, parsed = PayloadDecoder(frame, system_id=3), PayloadDecoder(frame, system_id=3)
+    for msg in mav.parse_buffer(b"".join(m.pack(mav) for m in sent)) or []:
+        as_json = {
+            k: (None if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in msg.to_dict().items()
+        }
+        as_json = {
+            k: [None if math.isnan(x) else x for x in v] if isinstance(v, list) else v
+            for k, v in as_json.items()
+            if k != "mavpackettype"
+        }
+
+        class Message:
+            message_name = msg.get_type()
+            system_id = 3
+            component_id = 1
+            fields_json = json.dumps(as_json)
+
+        fields = raw_fields(Message())
+        assert direct.handle_fields(Message.message_name, 3, fields)
+        assert parsed.handle(msg)
+    assert direct.gas is not None and parsed.gas is not None
+    assert direct.gas.tolist() == parsed.gas.tolist() == [0.5, 0.25, 0.125, 1.0]
+    assert direct.gas_time_usec == parsed.gas_time_usec == 5
+    assert direct.rejected == parsed.rejected == 0
 
 
 def test_no_autopilot_is_a_link_error() -> None:
