@@ -11,7 +11,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -32,10 +32,13 @@ from companion.onboard.link import LinkError
 from missions import NO_SAFETY, Mission, MissionError, load_mission, parse_overrides
 
 if TYPE_CHECKING:
+    from companion.core.policy import ActorCritic
+    from companion.onboard.agent import Agent, FlyOptions
     from companion.onboard.link import VehicleLink
     from companion.onboard.swarm_link import SwarmLink
 
 DEFAULT_MISSION = "paper_gas_search"
+_Commands = argparse._SubParsersAction  # the sub-command registry of the top parser
 TENSORBOARD_HELP = "also write TensorBoard events here (the 'tensorboard' extra)"
 
 
@@ -59,6 +62,16 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion", description=__doc__)
     sub = p.add_subparsers(required=True, metavar="COMMAND")
 
+    _add_train(sub)
+    _add_evaluate(sub)
+    _add_plot(sub)
+    _add_fly(sub)
+    _add_demo(sub)
+    _add_experiment(sub)
+    return p
+
+
+def _add_train(sub: _Commands) -> None:
     t = sub.add_parser("train", help="offline training against the bundled simulator")
     t.add_argument("--mission", default=DEFAULT_MISSION, help="mission file or bundled name")
     t.add_argument("--agents", type=int, default=None, help="UAVs (default: the mission's)")
@@ -90,6 +103,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
 
+
+def _add_evaluate(sub: _Commands) -> None:
     e = sub.add_parser("evaluate", help="evaluate on unseen maps")
     e.add_argument("--mission", default=DEFAULT_MISSION)
     src = e.add_mutually_exclusive_group(required=True)
@@ -105,11 +120,15 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     e.set_defaults(func=_cmd_evaluate)
 
+
+def _add_plot(sub: _Commands) -> None:
     pl = sub.add_parser("plot", help="score curves (Fig. 5) and final positions (Fig. 6)")
     pl.add_argument("runs", nargs="+", type=Path, help="episodes.csv files or run folders")
     pl.add_argument("--out", type=Path, required=True, help="output folder for PNGs")
     pl.set_defaults(func=_cmd_plot)
 
+
+def _add_fly(sub: _Commands) -> None:
     f = sub.add_parser("fly", help="fly a real or simulated autopilot over MAVLink")
     f.add_argument(
         "--connect",
@@ -187,6 +206,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_set(f)
     f.set_defaults(func=_cmd_fly)
 
+
+def _add_demo(sub: _Commands) -> None:
     d = sub.add_parser("demo", help="train FRL on the default mission, evaluate, plot")
     d.add_argument("--mission", default=DEFAULT_MISSION)
     d.add_argument("--episodes", type=int, default=500)
@@ -196,8 +217,6 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
     d.add_argument("--tensorboard", type=Path, metavar="DIR", help=TENSORBOARD_HELP)
     d.set_defaults(func=_cmd_demo)
-    _add_experiment(sub)
-    return p
 
 
 def _add_safety(p: argparse.ArgumentParser) -> None:
@@ -385,30 +404,49 @@ def _swarm_link(args: argparse.Namespace, link: VehicleLink, mission: Mission) -
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from companion.onboard.agent import Agent, FlyOptions
-    from companion.onboard.link import MavlinkLink
-
     if not args.setpoint_rate >= 5.0:
         raise ValueError(f"--setpoint-rate must be at least 5 Hz, got {args.setpoint_rate}")
     torch.set_num_threads(1)
-    mission = _mission(args)
+    policy, mission = _fly_policy(args, _mission(args))
+    options = _fly_options(args, mission)
+    if args.swarm_peer and args.swarm_listen is None:
+        raise ValueError("--swarm-peer needs --swarm-listen (where the peers send theirs)")
+    link = _open_link(args, mission)
+    try:
+        summary = _fly_with(args, link, mission, policy, options)
+    finally:
+        link.close()
+    if args.summary is not None:
+        args.summary.write_text(json.dumps(summary, indent=2))
+    _print_summary({k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
+    return 0 if summary["end_reason"] in ("arrived", "time_limit") else 1
+
+
+def _fly_policy(args: argparse.Namespace, mission: Mission) -> tuple[ActorCritic | None, Mission]:
+    """What ``fly`` flies: a checkpoint (resumed or given), a fresh model to learn, or None
+    for the gradient baseline; and the mission with the checkpoint's network shape."""
     if args.policy is None and args.model is None and not args.learn:
         raise ValueError("fly needs --model, --policy gradient, or --learn")
     if args.policy is not None and args.learn:
         raise ValueError("--learn trains a model; it cannot learn a --policy baseline")
     if args.fedserver and not args.learn:
         raise ValueError("--fedserver needs --learn (only learned weights are federated)")
-    policy = None
     resume = args.checkpoint if args.checkpoint is not None and args.checkpoint.exists() else None
     if resume is not None or args.model is not None:
-        policy, mission = load_policy(resume or args.model, mission)
-    elif args.learn:
+        return load_policy(resume or args.model, mission)
+    if args.learn:
         from companion.core.step import perception_config
 
         obs_dim = perception_config(mission, arrival_concentration=1.0).state_size
-        policy = make_policy(mission, 1, obs_dim, seed=0)
+        return make_policy(mission, 1, obs_dim, seed=0), mission
+    return None, mission
+
+
+def _fly_options(args: argparse.Namespace, mission: Mission) -> FlyOptions:
+    from companion.onboard.agent import FlyOptions
+
     ep = mission.episode
-    options = FlyOptions(
+    return FlyOptions(
         decision_period_s=ep.decision_period,
         setpoint_rate_hz=args.setpoint_rate,
         takeoff_altitude=mission.swarm.start_altitude,
@@ -420,24 +458,37 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         ready_timeout_s=args.ready_timeout,
         autopilot_fence=args.autopilot_fence,
     )
-    link: VehicleLink
+
+
+def _open_link(args: argparse.Namespace, mission: Mission) -> VehicleLink:
+    """The chosen backend's link to ``--connect`` (a one-line error when it cannot open)."""
+    from companion.onboard.link import MavlinkLink
+
     _check_url(args.link, args.connect)
     if args.link == "mavsdk":
         if args.signing_key is not None:
             raise ValueError("--link mavsdk cannot sign: MAVSDK has no MAVLink signing")
         from companion.onboard.link_mavsdk import MavsdkLink
 
-        link = MavsdkLink(args.connect, mission)
-    else:
-        try:
-            link = MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
-        except OSError as err:  # a refused TCP connection, a missing serial device
-            raise LinkError(f"--connect {args.connect}: {err.strerror or err}") from err
-    learner = None
-    background = None
-    swarm = None
-    if args.swarm_peer and args.swarm_listen is None:
-        raise ValueError("--swarm-peer needs --swarm-listen (where the peers send theirs)")
+        return MavsdkLink(args.connect, mission)
+    try:
+        return MavlinkLink(args.connect, mission, baud=args.baud, signing_key=args.signing_key)
+    except OSError as err:  # a refused TCP connection, a missing serial device
+        raise LinkError(f"--connect {args.connect}: {err.strerror or err}") from err
+
+
+def _fly_with(
+    args: argparse.Namespace,
+    link: VehicleLink,
+    mission: Mission,
+    policy: ActorCritic | None,
+    options: FlyOptions,
+) -> dict[str, Any]:
+    """One flight on an open link, with the learner, federation client and swarm link
+    that the options ask for; all of them closed again, whatever happens."""
+    from companion.onboard.agent import Agent
+
+    learner = background = swarm = None
     try:
         if args.learn:
             from companion.onboard.learner import OnboardLearner
@@ -453,7 +504,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             learner = OnboardLearner(
                 policy, mission, federation=background, checkpoint=args.checkpoint
             )
-        progress = _ProgressLine()
         if args.swarm_listen is not None:
             swarm = _swarm_link(args, link, mission)
         virtual = None
@@ -461,6 +511,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             from companion.onboard.virtual_gas import VirtualGas
 
             virtual = VirtualGas(mission, np.random.default_rng(0))
+        progress = _ProgressLine()
         agent = Agent(
             link,
             mission,
@@ -472,19 +523,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             progress=progress,
             swarm=swarm,
         )
-        # SIGUSR1: take control back after an operator override (never on its own).
-        import signal
-        import threading
-
-        main_thread = threading.current_thread() is threading.main_thread()
-        if main_thread:
-            previous = signal.signal(signal.SIGUSR1, lambda *_: agent.request_resume())
         try:
-            summary = agent.run()
+            return _run_resumable(agent)
         finally:
             progress.finish()
-            if main_thread:
-                signal.signal(signal.SIGUSR1, previous)
     finally:
         if swarm is not None:
             swarm.close()
@@ -492,11 +534,21 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             learner.close()
         if background is not None:
             background.close()
-        link.close()
-    if args.summary is not None:
-        args.summary.write_text(json.dumps(summary, indent=2))
-    _print_summary({k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
-    return 0 if summary["end_reason"] in ("arrived", "time_limit") else 1
+
+
+def _run_resumable(agent: Agent) -> dict[str, Any]:
+    """``agent.run()``; SIGUSR1 takes control back after an operator override (never on
+    its own)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return agent.run()
+    previous = signal.signal(signal.SIGUSR1, lambda *_: agent.request_resume())
+    try:
+        return agent.run()
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -547,7 +599,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_experiment(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_experiment(sub: _Commands) -> None:
     x = sub.add_parser(
         "experiment",
         help="the paper's Section 5 experiments as resumable sweeps over settings and seeds",
