@@ -149,16 +149,16 @@ def test_several_names_in_one_call(tmp_path):
 
 
 def test_a_failing_run_does_not_stop_the_sweep(tmp_path, monkeypatch, capsys):
-    import companion.offline.experiment as experiment
+    import companion.offline.experiment_runs as runs
 
-    real_train = experiment.train
+    real_train = runs.train
 
     def flaky(mission, *, mode, **kw):
         if mode == "central":
             raise RuntimeError("probability tensor contains nan")
         return real_train(mission, mode=mode, **kw)
 
-    monkeypatch.setattr(experiment, "train", flaky)
+    monkeypatch.setattr(runs, "train", flaky)
     args = ["experiment", "fig7", "--out", str(tmp_path), "--workers", "1", *TINY]
     assert main(args) == 1
     assert "failed:" in capsys.readouterr().out
@@ -166,7 +166,7 @@ def test_a_failing_run_does_not_stop_the_sweep(tmp_path, monkeypatch, capsys):
     assert "nan" in (folder / "runs" / "central-s0" / "failed.json").read_text()
     assert [r["setting"] for r in rows(folder / "summary.csv")] == ["frl", "independent"]
     assert "central seed 0: RuntimeError" in (folder / "summary.md").read_text()
-    monkeypatch.setattr(experiment, "train", real_train)
+    monkeypatch.setattr(runs, "train", real_train)
     assert main(args) == 0  # tried again on restart
     assert [r["setting"] for r in rows(folder / "summary.csv")] == ["frl", "central", "independent"]
 
