@@ -173,6 +173,14 @@ def compare(args: argparse.Namespace) -> int:
 
 
 def main() -> int:
+    args = _parser().parse_args()
+    torch.set_num_threads(args.threads)
+    if args.baseline is not None:
+        return compare(args)
+    return against_loop(args)
+
+
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, nargs="+", default=[1, 4, 16, 64])
     p.add_argument("--updates", type=int, default=3, help="horizons timed per measurement")
@@ -191,60 +199,17 @@ def main() -> int:
         metavar="DIR",
         help="another checkout: its batched trainer against this one's (no per-agent loop)",
     )
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    if args.baseline is not None:
-        return compare(args)
+    return p
+
+
+def against_loop(args: argparse.Namespace) -> int:
+    """The batched trainer against the per-agent loop, with the memory-traffic bound."""
     cfg = PPOConfig()
     horizon = 20
     bandwidth = copy_bandwidth()
     rows = []
     for n in args.agents:
-        batched = ActorCritic(n, OBS_DIM, N_ACTIONS, HIDDEN, HIDDEN, seed=0)
-        loop = PerAgentLoop.copy_of(batched, cfg)
-        learner = PPO(batched, cfg)
-        gen = torch.Generator().manual_seed(0)
-        env_b = _env(n) if args.with_env else None
-        env_l = _env(n) if args.with_env else None
-        rates_b, rates_l = [], []
-        for _ in range(args.repeats):  # interleaved, so a burst of load hits both sides
-            rates_b.append(
-                run(
-                    functools.partial(batched.act, generator=gen),
-                    batched.values,
-                    learner.update,
-                    n,
-                    cfg,
-                    horizon,
-                    args.updates,
-                    env_b,
-                )
-            )
-            rates_l.append(
-                run(
-                    functools.partial(loop.act, generator=gen),
-                    loop.values,
-                    loop.update,
-                    n,
-                    cfg,
-                    horizon,
-                    args.updates,
-                    env_l,
-                )
-            )
-        rate_b, rate_l = max(rates_b), max(rates_l)
-        weights = batched.n_parameters_per_agent() * n
-        bound = bandwidth / (bytes_per_weight_per_agent_step(cfg) * weights) * n
-        rows.append(
-            {
-                "agents": n,
-                "batched": round(rate_b, 1),
-                "loop": round(rate_l, 1),
-                "ratio": round(rate_b / rate_l, 2),
-                "memory_bound": round(bound, 1),
-                "batched_of_bound": round(rate_b / bound, 3),
-            }
-        )
+        rows.append(loop_row(n, args, cfg, horizon, bandwidth))
         if not args.json:
             r = rows[-1]
             print(
@@ -270,6 +235,55 @@ def main() -> int:
             f"measured copy bandwidth {bandwidth / 1e9:.1f} GB/s"
         )
     return 0
+
+
+def loop_row(
+    n: int, args: argparse.Namespace, cfg: PPOConfig, horizon: int, bandwidth: float
+) -> dict[str, float]:
+    """One row of :func:`against_loop`: ``n`` agents, both sides measured interleaved."""
+    batched = ActorCritic(n, OBS_DIM, N_ACTIONS, HIDDEN, HIDDEN, seed=0)
+    loop = PerAgentLoop.copy_of(batched, cfg)
+    learner = PPO(batched, cfg)
+    gen = torch.Generator().manual_seed(0)
+    env_b = _env(n) if args.with_env else None
+    env_l = _env(n) if args.with_env else None
+    rates_b, rates_l = [], []
+    for _ in range(args.repeats):  # interleaved, so a burst of load hits both sides
+        rates_b.append(
+            run(
+                functools.partial(batched.act, generator=gen),
+                batched.values,
+                learner.update,
+                n,
+                cfg,
+                horizon,
+                args.updates,
+                env_b,
+            )
+        )
+        rates_l.append(
+            run(
+                functools.partial(loop.act, generator=gen),
+                loop.values,
+                loop.update,
+                n,
+                cfg,
+                horizon,
+                args.updates,
+                env_l,
+            )
+        )
+    rate_b, rate_l = max(rates_b), max(rates_l)
+    weights = batched.n_parameters_per_agent() * n
+    bound = bandwidth / (bytes_per_weight_per_agent_step(cfg) * weights) * n
+    return {
+        "agents": n,
+        "batched": round(rate_b, 1),
+        "loop": round(rate_l, 1),
+        "ratio": round(rate_b / rate_l, 2),
+        "memory_bound": round(bound, 1),
+        "batched_of_bound": round(rate_b / bound, 3),
+    }
 
 
 def _env(n: int) -> Callable[[np.ndarray], None]:

@@ -26,6 +26,7 @@ import contextlib
 import csv
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -105,122 +106,165 @@ def train(
         require_tensorboard()  # a missing extra fails before anything is written
     torch.set_num_threads(mission.learning.torch_threads)
     out_dir.mkdir(parents=True, exist_ok=True)
-    seeds = np.random.SeedSequence(seed).spawn(4)
-    rng_world, rng_channel = (np.random.default_rng(s) for s in seeds[:2])
-    swarm = Swarm(mission, rng_world, n_agents=n_agents)
-    n = swarm.n_agents
-    flight = Flight(mission, swarm, arrival="truth")
-    obs = flight.start()
-    obs_dim = obs.shape[1]
-    cfg = PPOConfig.from_learning(mission.learning)
-    shared = mode == "central"
-    policy = make_policy(mission, 1 if shared else n, obs_dim, seed)
-    if not shared:
-        # Section 4.2: the server sends one initial global model to every UAV.
-        init = policy.get_weights(0)
-        for i in range(1, n):
-            policy.set_weights(i, init)
-    learner = PPO(policy, cfg, seed=seed)
-    act_gen = torch.Generator().manual_seed(int(seeds[2].generate_state(1)[0]))
-    global_weights = policy.get_weights(0)
-    channel: SimulatedChannel | HttpFederation | None = None
-    if mode == "frl":
-        channel = (
-            HttpFederation(mission, global_weights, out_dir / "fedserver", n)
-            if federation == "http"
-            else SimulatedChannel(mission.federation, n)
-        )
-    model_bytes = model_nbytes(global_weights)
-    horizon = mission.learning.horizon
-    buffer = RolloutBuffer(horizon if not shared else mission.episode.max_steps, n, obs_dim)
-    experience = np.zeros(n, dtype=np.int64)
-    arrived_worth = arrival_value(mission.learning)
+    run = _Training(mission, mode, n_agents, seed, out_dir, federation)
+    n = run.n
     recent: deque[float] = deque(maxlen=100)
-    env_steps = 0
     t0 = time.perf_counter()
     csv_path = out_dir / "episodes.csv"
     bar = tqdm(range(episodes), desc=f"train {mode} x{n}", disable=not progress, unit="ep")
     with contextlib.ExitStack() as stack, csv_path.open("w", newline="") as fh:
-        if isinstance(channel, HttpFederation):
-            stack.enter_context(channel)
+        if isinstance(run.channel, HttpFederation):
+            stack.enter_context(run.channel)
         writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         writer.writeheader()
         log = stack.enter_context(
-            TrainingLog(out_dir / "updates.csv", n, shared=shared, tensorboard=tensorboard)
+            TrainingLog(out_dir / "updates.csv", n, shared=run.shared, tensorboard=tensorboard)
         )
 
         def log_update(diagnostics: Diagnostics) -> None:
-            sps = env_steps / max(time.perf_counter() - t0, 1e-9)  # CleanRL's charts/SPS
-            log.update(diagnostics, episode=episode, env_steps=env_steps, sps=sps)
+            sps = run.env_steps / max(time.perf_counter() - t0, 1e-9)  # CleanRL's charts/SPS
+            log.update(diagnostics, episode=episode, env_steps=run.env_steps, sps=sps)
 
         for episode in bar:
             if episode > 0:
-                obs = flight.start()
-            bytes_up = np.zeros(n, dtype=np.int64)
-            bytes_down = np.zeros(n, dtype=np.int64)
-            over = False
-            while not over:
-                actions, logp, values = policy.act(obs, act_gen)
-                out = flight.step(actions)
-                over = out.episode_over
-                valid = out.learnable
-                # An agent's trajectory ends when it arrives or crashes, at the time limit,
-                # and on every step it was not in control; the time limit bootstraps.
-                truncated = out.live & ~out.terminated & over
-                trunc_values = (
-                    np.where(truncated, policy.values(out.obs), 0.0) if truncated.any() else None
-                )
-                dones = out.terminated | over | ~out.live
-                buffer.add(
-                    obs,
-                    out.actions,
-                    logp,
-                    values,
-                    learner_rewards(out.rewards, out.arrived, arrived_worth),
-                    dones,
-                    valid,
-                    trunc_values,
-                )
-                experience += valid
-                env_steps += int(valid.sum())
-                obs = out.obs
-                if not shared and buffer.full:
-                    log_update(learner.update(buffer.batch(policy.values(obs), cfg)))
-                    buffer.reset()
-            if shared:
-                up, diagnostics = _central_round(buffer, learner, cfg, obs_dim)
-                bytes_up += up
-                log_update(diagnostics)
-                bytes_down += model_bytes
-                global_weights = policy.get_weights(0)
-            elif channel is not None and (episode + 1) % mission.federation.round_period == 0:
-                global_weights, up, down = _federate(
-                    channel, episode, policy, experience, global_weights, rng_channel
-                )
-                bytes_up += up
-                bytes_down += down
-                experience[:] = 0
-            _write_episode(writer, episode, flight, recent, bytes_up, bytes_down)
+                run.obs = run.flight.start()
+            run.fly(log_update)
+            bytes_up, bytes_down = run.exchange(episode, log_update)
+            _write_episode(writer, episode, run.flight, recent, bytes_up, bytes_down)
             log.episode(
-                scores=flight.score,
-                success=flight.success(),
+                scores=run.flight.score,
+                success=run.flight.success(),
                 score_avg100=float(np.mean(recent)),
-                env_steps=env_steps,
+                env_steps=run.env_steps,
             )
             bar.set_postfix(score=f"{np.mean(recent):.2f}")
     if mode == "independent":
-        global_weights = policy.get_weights(0)
+        run.global_weights = run.policy.get_weights(0)
     model_path = out_dir / "model.safetensors"
-    save_checkpoint(model_path, global_weights, mission, obs_dim)
+    save_checkpoint(model_path, run.global_weights, mission, run.obs_dim)
     return TrainResult(
-        policy=policy,
-        global_weights=global_weights,
+        policy=run.policy,
+        global_weights=run.global_weights,
         csv_path=csv_path,
         model_path=model_path,
         wall_time_s=time.perf_counter() - t0,
-        env_steps=env_steps,
+        env_steps=run.env_steps,
         final_score_avg100=float(np.mean(recent)) if recent else float("nan"),
     )
+
+
+class _Training:
+    """One training run's swarm, learners, channel and counters between episodes.
+
+    Built in one fixed order: the seeded generators are drawn from in that order, so
+    changing it changes the results.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        mode: Mode,
+        n_agents: int | None,
+        seed: int,
+        out_dir: Path,
+        federation: Federation,
+    ) -> None:
+        self.mission = mission
+        seeds = np.random.SeedSequence(seed).spawn(4)
+        rng_world, self.rng_channel = (np.random.default_rng(s) for s in seeds[:2])
+        swarm = Swarm(mission, rng_world, n_agents=n_agents)
+        self.n = n = swarm.n_agents
+        self.flight = Flight(mission, swarm, arrival="truth")
+        self.obs = self.flight.start()
+        self.obs_dim = obs_dim = self.obs.shape[1]
+        self.cfg = PPOConfig.from_learning(mission.learning)
+        self.shared = shared = mode == "central"
+        self.policy = policy = make_policy(mission, 1 if shared else n, obs_dim, seed)
+        if not shared:
+            # Section 4.2: the server sends one initial global model to every UAV.
+            init = policy.get_weights(0)
+            for i in range(1, n):
+                policy.set_weights(i, init)
+        self.learner = PPO(policy, self.cfg, seed=seed)
+        self.act_gen = torch.Generator().manual_seed(int(seeds[2].generate_state(1)[0]))
+        self.global_weights = policy.get_weights(0)
+        self.channel: SimulatedChannel | HttpFederation | None = None
+        if mode == "frl":
+            self.channel = (
+                HttpFederation(mission, self.global_weights, out_dir / "fedserver", n)
+                if federation == "http"
+                else SimulatedChannel(mission.federation, n)
+            )
+        self.model_bytes = model_nbytes(self.global_weights)
+        horizon = mission.learning.horizon
+        self.buffer = RolloutBuffer(
+            horizon if not shared else mission.episode.max_steps, n, obs_dim
+        )
+        # Learnable steps per UAV since its last round: the weights of its model in FedAvg.
+        self.experience = np.zeros(n, dtype=np.int64)
+        self.arrived_worth = arrival_value(mission.learning)
+        self.env_steps = 0
+
+    def fly(self, log_update: Callable[[Diagnostics], None]) -> None:
+        """Fly one episode from ``self.obs``, each UAV updating its learner every horizon
+        (not ``central``, whose learner trains after the flight)."""
+        policy, flight, buffer = self.policy, self.flight, self.buffer
+        over = False
+        while not over:
+            actions, logp, values = policy.act(self.obs, self.act_gen)
+            out = flight.step(actions)
+            over = out.episode_over
+            valid = out.learnable
+            # An agent's trajectory ends when it arrives or crashes, at the time limit,
+            # and on every step it was not in control; the time limit bootstraps.
+            truncated = out.live & ~out.terminated & over
+            trunc_values = (
+                np.where(truncated, policy.values(out.obs), 0.0) if truncated.any() else None
+            )
+            dones = out.terminated | over | ~out.live
+            buffer.add(
+                self.obs,
+                out.actions,
+                logp,
+                values,
+                learner_rewards(out.rewards, out.arrived, self.arrived_worth),
+                dones,
+                valid,
+                trunc_values,
+            )
+            self.experience += valid
+            self.env_steps += int(valid.sum())
+            self.obs = out.obs
+            if not self.shared and buffer.full:
+                log_update(self.learner.update(buffer.batch(policy.values(self.obs), self.cfg)))
+                buffer.reset()
+
+    def exchange(
+        self, episode: int, log_update: Callable[[Diagnostics], None]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """After an episode: ``central``'s training on the server, or FRL's round when one
+        is due; the bytes each UAV sent and received."""
+        bytes_up = np.zeros(self.n, dtype=np.int64)
+        bytes_down = np.zeros(self.n, dtype=np.int64)
+        if self.shared:
+            up, diagnostics = _central_round(self.buffer, self.learner, self.cfg, self.obs_dim)
+            bytes_up += up
+            log_update(diagnostics)
+            bytes_down += self.model_bytes
+            self.global_weights = self.policy.get_weights(0)
+        elif self.channel is not None and (episode + 1) % self.mission.federation.round_period == 0:
+            self.global_weights, up, down = _federate(
+                self.channel,
+                episode,
+                self.policy,
+                self.experience,
+                self.global_weights,
+                self.rng_channel,
+            )
+            bytes_up += up
+            bytes_down += down
+            self.experience[:] = 0
+        return bytes_up, bytes_down
 
 
 def _federate(
