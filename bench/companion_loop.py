@@ -168,6 +168,20 @@ def _sim_process(base: int, speedup: float) -> subprocess.Popen[str]:
     return proc
 
 
+def _sim_thread(mission: Mission, base: int, speedup: float) -> MavlinkServer:
+    """The simulator on a thread of this process (``--sim thread``), the vehicle of ``fly``."""
+    server = MavlinkServer(
+        mission,
+        n_vehicles=1,
+        flavour="px4",
+        speedup=speedup,
+        ports=PortPlan(tcp_base=None, udp_client_base=base, udp_server_base=None),
+        seed=3,
+    )
+    server.start()
+    return server
+
+
 def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[str, Any]:
     mission = load_mission(
         "quick",
@@ -178,20 +192,8 @@ def fly(kind: str, seconds: float, speedup: float, sim: str = "thread") -> dict[
         },
     )
     base = free_base(1, 1)
-    server: MavlinkServer | None = None
-    proc: subprocess.Popen[str] | None = None
-    if sim == "process":
-        proc = _sim_process(base, speedup)
-    else:
-        server = MavlinkServer(
-            mission,
-            n_vehicles=1,
-            flavour="px4",
-            speedup=speedup,
-            ports=PortPlan(tcp_base=None, udp_client_base=base, udp_server_base=None),
-            seed=3,
-        )
-        server.start()
+    proc = _sim_process(base, speedup) if sim == "process" else None
+    server = _sim_thread(mission, base, speedup) if sim != "process" else None
     policy = _policy(mission)
     checkpoint = Path(tempfile.mkdtemp(prefix="companion-loop-")) / "learned.safetensors"
     learner = _TimedLearner(policy, mission, checkpoint=checkpoint) if kind == "learn" else None

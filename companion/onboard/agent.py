@@ -388,7 +388,6 @@ class Agent:
     def _search(self) -> tuple[float | None, str]:
         """The decision loop; returns (vehicle seconds to the source or None, end reason)."""
         link, opt, safety = self.link, self.opt, self.mission.safety
-        period = opt.decision_period_s
         start_ms = link.telemetry().time_boot_ms
         next_ms = start_ms
         arrived_ms: int | None = None
@@ -404,13 +403,11 @@ class Agent:
                 if link.wait_position(next_ms, timeout=0.05):
                     tel = link.telemetry()
                     break
-            next_ms += int(period * 1000)
+            next_ms += int(opt.decision_period_s * 1000)
             elapsed_s = (tel.time_boot_ms - start_ms) / 1000.0
-            if (
-                tel.battery_remaining is not None
-                and tel.battery_remaining <= safety.battery_rtl_percent
-            ):
-                self._intervene("low_battery", f"{tel.battery_remaining}%")
+            battery = tel.battery_remaining
+            if battery is not None and battery <= safety.battery_rtl_percent:
+                self._intervene("low_battery", f"{battery}%")
                 self._stop_commanding("low_battery")
                 link.return_to_launch()
                 return self._seconds(arrived_ms, start_ms), "low_battery"
@@ -430,23 +427,14 @@ class Agent:
             if elapsed_s >= opt.time_limit_s:
                 return None, "time_limit"
             gas_age = self._gas_age_s(tel)
-            if (
-                link.vehicle_seconds_since(tel.received_wall) > safety.stale_s
-                or gas_age > safety.stale_s
-            ):
+            tel_age = link.vehicle_seconds_since(tel.received_wall)
+            if tel_age > safety.stale_s or gas_age > safety.stale_s:
                 self._intervene("stale_telemetry", f"gas {gas_age:.1f} s old")
                 self._command(np.zeros(3))
                 continue
             readings = self._readings(tel)
             state, arrived = self.observe(readings)
-            if self.learner is not None:
-                if self.learner.pending and self._move is not None:
-                    r, collided = self.move_reward(self._move, readings)
-                    self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
-                self._move = None
-                self.learner.poll()
-                for diagnostics in self.learner.take_diagnostics():
-                    self._event("ppo_update", **diagnostics)
+            self._learn(state, readings, arrived)
             if arrived:
                 arrived_ms = tel.time_boot_ms
                 self.arrived_position = _r(tel.pos_enu)
@@ -467,6 +455,18 @@ class Agent:
                 self.learner.record(state, action, logp, value, action == wanted)
                 self._move = (action, readings.gas)
             self._event("decision", t=elapsed_s, pos=_r(tel.pos_enu), action=int(action))
+
+    def _learn(self, state: np.ndarray, readings: LiveReadings, arrived: bool) -> None:
+        """On-board learning: the last move's reward and ``state``, then updates taken in."""
+        if self.learner is None:
+            return
+        if self.learner.pending and self._move is not None:
+            r, collided = self.move_reward(self._move, readings)
+            self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
+        self._move = None
+        self.learner.poll()
+        for diagnostics in self.learner.take_diagnostics():
+            self._event("ppo_update", **diagnostics)
 
     def _await_resume(self, start_ms: int) -> bool:
         """After an override: wait (hands off) for ``request_resume`` until the time limit;

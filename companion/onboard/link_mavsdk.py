@@ -2,7 +2,10 @@
 
 ``MavsdkLink`` offers the same interface as ``companion.onboard.link.MavlinkLink`` (the pymavlink
 backend), so the same ``companion.onboard.agent.Agent`` flies a vehicle through either. It reuses
-that module's ``Telemetry``, ``LinkError``, ``Flavour`` and mode names.
+that module's ``Telemetry``, ``LinkError``, ``Flavour`` and mode names. Three parts of it live
+in their own modules: the subscription handlers (``companion.onboard.mavsdk_telemetry``), the
+setpoint sender and its watchdog (``mavsdk_setpoints``), parameters and the fence
+(``mavsdk_parameters``).
 
 MAVSDK's asyncio API runs on a private event loop in a background thread. Subscriptions
 (position, velocity, armed, flight mode, landed state, battery, home, health, status text,
@@ -75,26 +78,20 @@ import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Coroutine, Mapping
 from typing import Any, TypeVar
 
-import numpy as np
-
-from companion.onboard.link import (
-    ARDUPILOT_DATA_STREAMS,
-    MAV,
-    CommandRefused,
-    LinkError,
-    MissionItem,
-)
-from companion.onboard.modes import ARDUPILOT_MODES, Flavour, custom_mode_of, flight_mode_name
-from companion.onboard.vehicle_state import StateReader, VehicleState, valid_fix
+from companion.onboard.link import ARDUPILOT_DATA_STREAMS, MAV, CommandRefused, LinkError
+from companion.onboard.mavsdk_parameters import ParametersAndFence
+from companion.onboard.mavsdk_setpoints import SetpointSender
+from companion.onboard.mavsdk_telemetry import TelemetryHandlers, raw_fields
+from companion.onboard.modes import ARDUPILOT_MODES, Flavour, flight_mode_name
+from companion.onboard.vehicle_state import StateReader, VehicleState
 from missions import Mission
 from swarm_common.geodesy import GeodeticFrame
-from swarm_common.mission import mission_item
 from swarm_common.payload import PayloadDecoder
 
-__all__ = ["MavsdkLink", "flight_mode_name"]
+__all__ = ["MavsdkLink", "flight_mode_name", "raw_fields"]
 
 log = logging.getLogger("companion.onboard.link_mavsdk")
 
@@ -140,18 +137,6 @@ def _direct_message(name: str, target: int, fields: Mapping[str, float]) -> Any:
     )
 
 
-def raw_fields(message: Any) -> dict[str, Any]:
-    """A MavlinkDirect message's fields by their MAVLink names, NaN back in place of the
-    JSON ``null`` it arrives as."""
-    fields: dict[str, Any] = json.loads(message.fields_json)
-    for key, value in fields.items():
-        if isinstance(value, list):
-            fields[key] = [math.nan if v is None else v for v in value]
-        elif value is None:
-            fields[key] = math.nan
-    return fields
-
-
 def _forward_mavsdk_logs() -> None:
     """Route MAVSDK's own log lines into Python logging (once per process)."""
     global _log_forwarding
@@ -177,7 +162,7 @@ def _forward_mavsdk_logs() -> None:
     _log_forwarding = True
 
 
-class MavsdkLink(StateReader):
+class MavsdkLink(TelemetryHandlers, SetpointSender, ParametersAndFence, StateReader):
     """One MAVSDK connection to one autopilot, driven from synchronous code.
 
     ``url``: a MAVSDK connection URL (``udpin://127.0.0.1:14540`` for PX4 SITL,
@@ -214,9 +199,7 @@ class MavsdkLink(StateReader):
         self._raw_wanted = raw_messages
         self.raw_messages = False
         """MavlinkDirect is subscribed (after ``wait_autopilot``)."""
-        self._setpoint_timeout_arg = setpoint_timeout_s
-        self.setpoint_timeout_s = 1.0 if setpoint_timeout_s is None else setpoint_timeout_s
-        """Vehicle seconds of caller silence before the watchdog stops the re-sending."""
+        self._init_setpoints(setpoint_timeout_s)
         self.call_timeout_s = call_timeout_s
         self.flavour: Flavour | None = None
         self.mav_type: int | None = None
@@ -224,12 +207,6 @@ class MavsdkLink(StateReader):
         self.health_all_ok = False
         self.send_errors = 0
         self.bad_frames = 0
-        self.watchdog_stops = 0
-        """How often the caller went quiet in the control mode and the link called
-        offboard.stop() (the vehicle then holds)."""
-        self.offboard_renewals = 0
-        """How often the caller went quiet outside the control mode and the link replaced
-        the offboard plugin to end MAVSDK's re-sending without a mode change."""
 
         self.state = VehicleState()
         self._t0 = time.monotonic()
@@ -237,15 +214,6 @@ class MavsdkLink(StateReader):
         """GLOBAL_POSITION_INT's time_boot_ms arrives (raw messages): the vehicle's clock."""
         self._connected = False
         """MAVSDK's connection state (the loop's own: only the loop reads and writes it)."""
-        self._setpoint_lock = threading.Lock()
-
-        # Setpoints: the newest from the caller, handed to the sender task.
-        self._setpoint: np.ndarray | None = None
-        self._setpoint_wall = 0.0
-        self._setpoint_boot_ms = 0
-        self._setpoint_event: asyncio.Event | None = None
-        self._streaming = False
-        """A setpoint has gone to MAVSDK since the last offboard.stop()."""
         self._closed = False
         self._vehicle_mav_type = 0
 
@@ -447,94 +415,6 @@ class MavsdkLink(StateReader):
         if self._system is None:
             raise LinkError("no autopilot yet: call wait_autopilot first")
 
-    # -- subscriptions (on the loop) --------------------------------------------------
-
-    def _alive(self) -> None:
-        """Any update while connected: the fallback heartbeat time (no raw HEARTBEAT)."""
-        if not self.raw_messages and self._connected:
-            self.state.take_heartbeat(time.monotonic())
-
-    def _on_position(self, p: Any) -> None:
-        lla = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m)
-        if not all(math.isfinite(v) for v in lla) or not valid_fix(lla[0], lla[1]):
-            return
-        now = time.monotonic()
-        synthetic = None  # without raw messages, the clock is wall time x speedup
-        if not self._raw_clock:
-            synthetic = int((now - self._t0) * self.speedup * 1000.0)
-        pos = self.frame.to_enu([lla])[0]
-        rel_alt = float(p.relative_altitude_m)
-        self.state.take_position(now, pos, rel_alt, boot_ms=synthetic, clock_sample=False)
-        self._alive()
-
-    def _on_velocity(self, v: Any) -> None:
-        self.state.take_velocity(np.array([v.east_m_s, v.north_m_s, -v.down_m_s], dtype=float))
-        self._alive()
-
-    def _on_armed(self, armed: Any) -> None:
-        self.state.take_armed(bool(armed))
-        self._alive()
-
-    def _on_flight_mode(self, mode: Any) -> None:
-        flavour = self.flavour or "ardupilot"
-        name = flight_mode_name(flavour, getattr(mode, "name", str(mode)))
-        self.state.take_mode(name, custom_mode_of(flavour, name))
-        self._alive()
-
-    def _on_landed(self, state: Any) -> None:
-        self.state.take_landed(int(state))
-        self._alive()
-
-    def _on_battery(self, battery: Any) -> None:
-        pct = float(battery.remaining_percent)
-        self.state.take_battery(round(pct) if math.isfinite(pct) and pct >= 0 else None)
-        self._alive()
-
-    def _on_home(self, home: Any) -> None:
-        if math.isfinite(home.absolute_altitude_m):
-            self.state.take_home(float(home.absolute_altitude_m))
-
-    def _on_health(self, ok: Any) -> None:
-        self.health_all_ok = bool(ok)
-
-    def _on_status_text(self, text: Any) -> None:
-        self.state.take_text(str(text.text))
-
-    def _on_connected(self, connected: Any) -> None:
-        self._connected = bool(connected)
-        if connected and not self.raw_messages:
-            self.state.take_heartbeat(time.monotonic())
-        if not connected:
-            log.warning("MAVSDK: the vehicle is disconnected")
-
-    def _on_raw(self, message: Any) -> None:
-        """A MavlinkDirect message: its fields as a dict (``raw_fields``), never a fake
-        pymavlink message."""
-        src = int(message.system_id)
-        if src != self.target_system:
-            return
-        kind = str(message.message_name)
-        fields = raw_fields(message)
-        if kind == "HEARTBEAT":
-            if int(message.component_id) != 1 or fields["autopilot"] == MAV.MAV_AUTOPILOT_INVALID:
-                return
-            if self.mav_type is None:
-                self.mav_type = int(fields["type"])
-            custom = int(fields["base_mode"]) & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            mode = int(fields["custom_mode"]) if custom else None
-            self.state.take_heartbeat(time.monotonic(), custom_mode=mode)
-        elif kind == "GLOBAL_POSITION_INT":
-            self._raw_clock = True
-            self.state.take_clock(time.monotonic(), int(fields["time_boot_ms"]))
-        elif kind == "SYS_STATUS":
-            self.state.take_sys_status(
-                int(fields["onboard_control_sensors_present"]),
-                int(fields["onboard_control_sensors_health"]),
-                -1,  # the battery comes from MAVSDK's battery plugin
-            )
-        else:
-            self.state.take_payload(kind, src, fields)
-
     # -- the vehicle clock ------------------------------------------------------------
 
     @property
@@ -646,14 +526,6 @@ class MavsdkLink(StateReader):
         else:
             raise LinkError(f"set_mode {name}: not a mode MavsdkLink can set")
 
-    async def _start_offboard(self) -> None:
-        from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
-
-        if not self._streaming:  # MAVSDK refuses start() before a first setpoint
-            await self._offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-            self._streaming = True
-        await self._offboard.start()
-
     def arm(self) -> None:
         """ARM_DISARM through MavlinkDirect (the MAV_RESULT tells a "not yet" from a "no"),
         else MAVSDK's ``action.arm``, whose refusals all count as "not yet"."""
@@ -685,165 +557,3 @@ class MavsdkLink(StateReader):
 
     def return_to_launch(self) -> None:
         self.set_mode("RTL")
-
-    # -- parameters and the fence (companion.onboard.autopilot_fence) ---------------------------
-
-    def read_param(self, name: str) -> float:
-        """A parameter's value through the param plugin (float, else int)."""
-        self._require()
-        return self._call(f"get {name}", self._get_param(name))[0]
-
-    def set_param(self, name: str, value: float) -> float:
-        """Set a parameter in its own type (the param plugin waits for the autopilot's
-        PARAM_VALUE), then read it back; returns the value the autopilot holds."""
-        self._require()
-
-        async def set_and_read() -> float:
-            from mavsdk.plugins.param import ParamError, ParamResult
-
-            _, is_int = await self._get_param(name)
-            try:
-                if is_int:
-                    await self._param.set_param_int(name, round(value))
-                else:
-                    await self._param.set_param_float(name, float(value))
-            except ParamError as err:
-                # ArduCopter 4.7 confirms a PARAM_SET of FENCE_ACTION (INT8) with a REAL32
-                # PARAM_VALUE, which MAVSDK calls WRONG_TYPE: the value read back judges.
-                if err.result not in (ParamResult.WRONG_TYPE, ParamResult.TYPE_MISMATCH):
-                    raise
-            return (await self._get_param(name))[0]
-
-        return self._call(f"set {name}", set_and_read())
-
-    async def _get_param(self, name: str) -> tuple[float, bool]:
-        """(value, is an integer parameter): MAVSDK's typed getters, float first."""
-        from mavsdk.plugins.param import ParamError, ParamResult
-
-        try:
-            return float(await self._param.get_param_float(name)), False
-        except ParamError as err:
-            if err.result not in (ParamResult.WRONG_TYPE, ParamResult.TYPE_MISMATCH):
-                raise
-        return float(await self._param.get_param_int(name)), True
-
-    def upload_fence(self, items: Sequence[MissionItem]) -> None:
-        """The fence items through MAVSDK's mission_raw plugin (``upload_geofence``: the
-        mission protocol with MAV_MISSION_TYPE_FENCE)."""
-        from mavsdk.plugins.mission_raw import MissionItem as RawItem
-
-        raw = [
-            RawItem(
-                seq=i,
-                frame=it.frame,
-                command=it.command,
-                current=0,
-                autocontinue=0,
-                param1=it.param1,
-                param2=it.param2,
-                param3=it.param3,
-                param4=it.param4,
-                x=it.x,
-                y=it.y,
-                z=it.z,
-                mission_type=MAV.MAV_MISSION_TYPE_FENCE,
-            )
-            for i, it in enumerate(items)
-        ]
-        self._call("upload_geofence", self._mission().upload_geofence(raw))
-
-    def download_fence(self) -> list[MissionItem]:
-        """The fence the autopilot holds (mission_raw ``download_geofence``)."""
-        raw = self._call("download_geofence", self._mission().download_geofence())
-        return [mission_item(r) for r in raw]
-
-    def _mission(self) -> Any:
-        """The mission_raw plugin, made on first use."""
-        self._require()
-        if self._mission_raw is None:
-            from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-
-            self._mission_raw = MissionRawAsync(self._system)
-        return self._mission_raw
-
-    def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
-        """The newest velocity setpoint (ENU m/s), for the sender task; never blocks or
-        raises (a closed or broken link counts it in ``send_errors``)."""
-        v = np.asarray(vel_enu, dtype=np.float64).reshape(3).copy()
-        event = self._setpoint_event
-        boot_ms = self.state.boot_ms
-        with self._setpoint_lock:
-            self._setpoint = v
-            self._setpoint_wall = time.monotonic()
-            self._setpoint_boot_ms = boot_ms
-        if event is None or self._closed:
-            self.send_errors += 1
-            return
-        try:
-            self._loop.call_soon_threadsafe(event.set)
-        except RuntimeError:  # the loop is closed
-            self.send_errors += 1
-
-    async def _send_setpoints(self) -> None:
-        """Hand each newest setpoint to MAVSDK; the setpoint-loss watchdog."""
-        from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
-
-        event = self._setpoint_event
-        assert event is not None
-        while True:
-            try:
-                await asyncio.wait_for(event.wait(), timeout=0.05)
-            except asyncio.TimeoutError:
-                await self._watchdog()
-                continue
-            event.clear()
-            with self._setpoint_lock:
-                v = self._setpoint
-            if v is None:
-                continue
-            if not np.isfinite(v).all():
-                v = np.zeros(3)
-            ve, vn, vu = (float(x) for x in v)
-            try:
-                await self._offboard.set_velocity_ned(VelocityNedYaw(vn, ve, -vu, 0.0))
-                self._streaming = True
-            except Exception as err:  # never into the caller's loop
-                self.send_errors += 1
-                if self.send_errors <= 3:
-                    log.warning("set_velocity_ned failed: %s", err)
-
-    async def _watchdog(self) -> None:
-        """The caller went quiet: stop MAVSDK's re-sending while the vehicle still flies it."""
-        if self.setpoint_timeout_s is None or not self._streaming:
-            return
-        with self._setpoint_lock:
-            last, last_ms = self._setpoint_wall, self._setpoint_boot_ms
-        now_ms = self.state.boot_ms
-        in_control = self.state.mode == self.control_mode
-        if not last:
-            return
-        # On the vehicle's own clock when there is one, as its failsafe would judge it.
-        raw = self._raw_clock
-        quiet = (now_ms - last_ms) / 1000.0 if raw else self.vehicle_seconds_since(last)
-        if quiet <= self.setpoint_timeout_s:
-            return
-        self._streaming = False
-        if not in_control:
-            # Someone else has the vehicle: no mode change, but MAVSDK would go on re-sending
-            # the last setpoint (flown again if anyone picks the control mode): a new offboard
-            # plugin ends the old one's re-sending.
-            self._renew_offboard()
-            return
-        self.watchdog_stops += 1
-        log.warning("no setpoint for %.1f vehicle s: offboard.stop()", quiet)
-        try:
-            await self._offboard.stop()
-        except Exception as err:
-            log.warning("offboard.stop failed: %s", err)
-
-    def _renew_offboard(self) -> None:
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync
-
-        old, self._offboard = self._offboard, OffboardAsync(self._system)
-        old.destroy()
-        self.offboard_renewals += 1
