@@ -41,6 +41,7 @@ from starlette.concurrency import run_in_threadpool
 
 from fedserver.api.metrics import add_metrics_routes
 from fedserver.api.model import add_model_routes
+from fedserver.api.page import add_page_routes
 from fedserver.api.refusals import ApiError, install_refusal_handlers
 from fedserver.api.service import Service
 from fedserver.api.status import add_status_routes
@@ -73,6 +74,7 @@ def create_app(
     # In this order: it is the order of the OpenAPI description's paths.
     for add_routes in (add_status_routes, add_model_routes, add_upload_routes, add_metrics_routes):
         add_routes(app, svc)
+    add_page_routes(app, svc)  # GET /ui, not in the OpenAPI description
     return app
 
 

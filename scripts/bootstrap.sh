@@ -15,3 +15,8 @@ fi
 # without its GUI dependencies (opencv, vtk, shapely: hundreds of MB this project never
 # opens); its console and the modules the test loads need only pymavlink and pyserial.
 .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "MAVProxy==1.8.75"
+# Chromium for the page tests (Playwright drives the system's browser; `playwright install`
+# cannot download here). Debian's package; needs root, as CI runs this script.
+command -v chromium >/dev/null || {
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+}
