@@ -9,6 +9,10 @@ sends can stop the clock. The port plan is in docs/sim_vehicle.md.
 
 ``MavlinkServer.start()`` runs it on a background thread (tests, notebooks);
 ``MavlinkServer.serve()`` runs it in the caller's loop (the command line).
+
+The world it steps is sim_vehicle.sim_world's ``SimWorld``, the port plan
+sim_vehicle.ports', and a link (parser, queued frames, datagrams, counters)
+sim_vehicle.links'; their names are importable from here too.
 """
 
 from __future__ import annotations
@@ -18,8 +22,6 @@ import contextlib
 import functools
 import logging
 import math
-import random
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -30,19 +32,25 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from missions import Mission
-from sim_vehicle import dynamics
-from sim_vehicle.autopilot import (
-    CHANNELS,
-    PROFILES,
-    Autopilot,
-    AutopilotConfig,
-    Flavour,
-    Message,
+from sim_vehicle.autopilot import Autopilot
+from sim_vehicle.autopilot_config import PROFILES, AutopilotConfig, Flavour, Message
+from sim_vehicle.links import MAX_DATAGRAM as MAX_DATAGRAM
+from sim_vehicle.links import (
+    TCP_CHANNEL,
+    UDP_CLIENT_CHANNEL,
+    UDP_SERVER_CHANNEL,
+    Link,
+    LinkCounters,
+    datagrams,
+    new_parser,
+    signing_timestamp,
 )
-from sim_vehicle.dynamics import PointMassState
-from sim_vehicle.swarm import Swarm, colliding, nearest_objects
-from sim_vehicle.world import MapState, inside_area
-from swarm_common.arrays import BoolArray, FloatArray
+from sim_vehicle.ports import PortPlan
+from sim_vehicle.ports import free_base as free_base
+from sim_vehicle.sim_world import SimWorld
+from sim_vehicle.streams import CHANNELS as CHANNELS
+from sim_vehicle.world import MapState
+from swarm_common.arrays import FloatArray
 from swarm_common.geodesy import GeodeticFrame
 from swarm_common.payload import encode_gas, encode_layout, encode_nearest, encode_neighbours
 
@@ -51,12 +59,8 @@ __all__ = ["LinkCounters", "MavlinkServer", "PortPlan", "SimWorld"]
 log = logging.getLogger(__name__)
 
 MAVLINK2_MAGIC = 0xFD
-TCP_CHANNEL, UDP_CLIENT_CHANNEL, UDP_SERVER_CHANNEL = CHANNELS
-"""Each endpoint is one MAVLink channel of the vehicle, with its own stream rates."""
 TCP_BUFFER_LIMIT = 1 << 20
 """Bytes queued to a TCP client that does not read before its frames are dropped."""
-MAX_DATAGRAM = 1400
-"""Bytes of frames one UDP datagram carries at most (below a 1500-byte MTU)."""
 MAX_UDP_PEERS = 8
 """Peers a UDP endpoint remembers; the oldest is forgotten first."""
 LOG_PERIOD = 5.0
@@ -82,323 +86,24 @@ def _whole(value: float) -> int | None:
     return int(value) if math.isfinite(value) and value == int(value) else -1
 
 
-def free_base(stride: int, count: int, host: str = "127.0.0.1") -> int:
-    """A random base port whose ``count`` ports (base + stride * i) are free for TCP and UDP
-    on ``host``: for tests and benchmarks that start servers beside other runs."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - stride * count)
-        if all(_port_free(host, base + stride * i) for i in range(count)):
-            return base
-    raise RuntimeError(f"no {count} free ports {stride} apart on {host}")
+def _startup(profile: str, **delays: float | None) -> dict[str, float]:
+    """The start-up of ``profile`` (``PROFILES``) with the delays that are given (not
+    None) in its place: ``AutopilotConfig`` fields by name."""
+    if profile not in PROFILES:
+        raise ValueError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    return {**PROFILES[profile], **{k: v for k, v in delays.items() if v is not None}}
 
 
-def _port_free(host: str, port: int) -> bool:
-    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
-        with socket.socket(socket.AF_INET, kind) as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                return False
-    return True
-
-
-@dataclass(frozen=True)
-class PortPlan:
-    """Where vehicle i (0-based) listens and sends; ``None`` turns an endpoint off."""
-
-    tcp_base: int | None = 5760
-    """TCP server of vehicle i at tcp_base + tcp_stride * i (ArduPilot SITL: 5760 + 10 i)."""
-    tcp_stride: int = 10
-    udp_client_base: int | None = 14540
-    """Vehicle i sends to host:udp_client_base + i (PX4 SITL: 14540 + i; client udpin)."""
-    udp_server_base: int | None = 14640
-    """Vehicle i listens on udp_server_base + i and answers whoever sends to it (udpout)."""
-    host: str = "127.0.0.1"
-
-    def tcp(self, i: int) -> int | None:
-        return None if self.tcp_base is None else self.tcp_base + self.tcp_stride * i
-
-    def udp_client(self, i: int) -> int | None:
-        return None if self.udp_client_base is None else self.udp_client_base + i
-
-    def udp_server(self, i: int) -> int | None:
-        return None if self.udp_server_base is None else self.udp_server_base + i
-
-    def check(self, n: int) -> None:
-        """Raise ValueError, naming the field, if n vehicles' ports clash or do not exist."""
-        seen: dict[tuple[str, int], str] = {}
-        for i in range(n):
-            for name, proto, port in (
-                ("tcp_base", "tcp", self.tcp(i)),
-                ("udp_client_base", "udp", self.udp_client(i)),
-                ("udp_server_base", "udp", self.udp_server(i)),
-            ):
-                if port is None:
-                    continue
-                if not 1 <= port <= 65535:
-                    raise ValueError(f"{name}: vehicle {i} would get port {port}, not 1..65535")
-                if (proto, port) in seen:
-                    raise ValueError(
-                        f"{name}: vehicle {i} would get {proto} port {port}, already the "
-                        f"{seen[proto, port]}; choose other base ports"
-                    )
-                seen[proto, port] = f"{name} port of vehicle {i}"
-
-    def describe(self, n: int) -> str:
-        """The plan as printed on start: one line per vehicle."""
-        lines = []
-        for i in range(n):
-            parts = [f"vehicle {i} (sysid {i + 1}):"]
-            if (tcp := self.tcp(i)) is not None:
-                parts.append(f"tcp server {self.host}:{tcp}")
-            if (out := self.udp_client(i)) is not None:
-                parts.append(f"udp to {self.host}:{out} (client udpin)")
-            if (srv := self.udp_server(i)) is not None:
-                parts.append(f"udp server {self.host}:{srv} (client udpout)")
-            lines.append("  ".join(parts))
-        return "\n".join(lines)
-
-
-@dataclass
-class LinkCounters:
-    """Per-vehicle input accounting (summed over its links)."""
-
-    frames: int = 0
-    """Good MAVLink 2 frames handed to the autopilot."""
-    bad_data: int = 0
-    """Garbage, truncated or corrupt input (pymavlink BAD_DATA or parser errors)."""
-    mavlink1: int = 0
-    """MAVLink 1 frames (dropped: the simulator speaks MAVLink 2 only)."""
-    bad_signature: int = 0
-    """With signing on: unsigned or wrongly signed frames (dropped)."""
-    handler_errors: int = 0
-    """Messages whose handling raised (logged, dropped)."""
-    dropped_out: int = 0
-    """Frames not sent because a TCP client stopped reading."""
-    clients: int = 0
-    """TCP clients connected now."""
-
-
-class SimWorld:
-    """The swarm's map and start positions, flown at the physics rate with a ground floor.
-
-    Unlike ``Swarm.step`` (a whole decision period inside the altitude band), vehicles here
-    stand on the terrain until they take off; the band's top is the ceiling, and its floor
-    holds only vehicles that fly a client's setpoints (``step``'s ``floor``). Contacts with
-    towers and other vehicles are found at every step (``contacts``); with the mission's
-    ``episode.end_on_collision`` a vehicle that hits something is out (no obstacle, no
-    collisions) until the next reset, as in ``Swarm``.
-    """
-
-    def __init__(self, mission: Mission, n_vehicles: int, rng: np.random.Generator) -> None:
-        self.mission = mission
-        self.swarm = Swarm(mission, rng, n_vehicles)
-        (e0, e1), (n0, n1) = mission.area.bounds
-        self._en_low = np.array([e0, n0])
-        self._en_high = np.array([e1, n1])
-        self.homes: FloatArray = np.zeros((n_vehicles, 3))
-        self.state = PointMassState(self.homes, self.homes)
-        self.active = np.ones(n_vehicles, dtype=bool)
-        """(n,) False for vehicles out of the episode after a crash."""
-        self._touching = np.zeros(n_vehicles, dtype=bool)
-        self.episode = 0
-        """Resets so far (0: the first episode, before any reset)."""
-        self.map_number = 0
-        """Maps used so far, less one (0: the first map)."""
-        self.reset()
-        self.episode = 0
-        # Spawned after the swarm's own streams, so the map and homes of a seed stay as
-        # they were; the payload's noise does not depend on how often it is read.
-        self.noise_rng = rng.spawn(1)[0]
-
-    @property
-    def n_vehicles(self) -> int:
-        return self.swarm.n_agents
-
-    def ground(self, positions: FloatArray) -> FloatArray:
-        """(n,) terrain height under (n, 3) ENU positions."""
-        heights: FloatArray = self.swarm.map.terrain.height(positions[:, :2])
-        return heights
-
-    def reset(self, new_map: MapState | None = None) -> FloatArray:
-        """A new episode: every vehicle on the ground at a new start (the swarm's draw
-        around the source), all active. ``new_map`` replaces the map; without it the
-        mission's schedule (a new map every ``world.map_change_period`` episodes) applies,
-        as in offline training. Returns the (n, 3) new homes."""
-        before = self.swarm.map
-        readings = self.swarm.reset(map_state=new_map)
-        if self.swarm.map is not before:
-            self.map_number += 1
-        starts = readings.positions.copy()
-        starts[:, 2] = self.ground(starts)
-        self.homes = starts.copy()
-        self.state = PointMassState(starts, np.zeros_like(starts))
-        self.active[:] = True
-        self._touching[:] = False
-        self.episode += 1
-        return self.homes.copy()
-
-    def place(self, i: int, east_north: tuple[float, float] | None = None) -> FloatArray:
-        """Put vehicle i on the ground at ``east_north`` (default: its home), active again.
-
-        Raises ValueError naming the problem when the point is outside the area (less the
-        geofence margin) or within ``world.obstacles.start_clearance`` of a tower."""
-        if east_north is None:
-            point = self.homes[i, :2].copy()
-        else:
-            point = np.array(east_north, dtype=np.float64)
-            margin = self.mission.safety.geofence_margin
-            if (
-                not np.all(np.isfinite(point))
-                or not inside_area(self.mission, point[None, :], margin)[0]
-            ):
-                raise ValueError(
-                    f"east, north ({point[0]:g}, {point[1]:g}): outside the area less "
-                    f"safety.geofence_margin {margin:g} m"
-                )
-            towers = self.swarm.map.towers
-            clearance = self.mission.world.obstacles.start_clearance
-            if towers.count:
-                xyz = np.array([[point[0], point[1], 0.0]])
-                if towers.clearance(xyz).min() < clearance:
-                    raise ValueError(
-                        f"east, north ({point[0]:g}, {point[1]:g}): within "
-                        f"world.obstacles.start_clearance {clearance:g} m of a tower"
-                    )
-        home = np.array([point[0], point[1], 0.0])
-        home[2] = self.ground(home[None, :])[0]
-        self.homes[i] = home
-        positions = self.state.positions.copy()
-        velocities = self.state.velocities.copy()
-        positions[i], velocities[i] = home, 0.0
-        self.state = PointMassState(positions, velocities)
-        self.active[i] = True
-        self._touching[i] = False
-        return home.copy()
-
-    def step(
-        self, vel_setpoints_enu: FloatArray, dt: float, floor: BoolArray | None = None
-    ) -> None:
-        """Advance ``dt`` seconds toward (n, 3) ENU velocity setpoints. Vehicles in the
-        (n,) ``floor`` mask do not go below the altitude band's floor (one already below it
-        may climb, not sink)."""
-        safety = self.mission.safety
-        moved = dynamics.step(self.state, vel_setpoints_enu, dt, safety.max_accel, safety.max_speed)
-        en = np.clip(moved.positions[:, :2], self._en_low, self._en_high)
-        ground = self.ground(moved.positions)
-        band = self.mission.area.altitude
-        low = ground
-        if floor is not None and floor.any():
-            keep = np.minimum(self.state.positions[:, 2], ground + band.min)
-            low = np.where(floor, np.maximum(ground, keep), ground)
-        lower = np.column_stack([np.broadcast_to(self._en_low, en.shape), low])
-        upper = np.column_stack([np.broadcast_to(self._en_high, en.shape), ground + band.max])
-        self.state = dynamics.clip_to_bounds(moved, lower, upper)
-
-    def contacts(self) -> tuple[BoolArray, BoolArray]:
-        """(n,) masks of active vehicles whose contact with a tower, or with another
-        active vehicle, began at the last step (``Swarm``'s collision rule). With
-        ``episode.end_on_collision`` they are out from now on."""
-        tower_hit, uav_hit = colliding(
-            self.state.positions,
-            self.active,
-            self.mission.swarm.uav_radius,
-            self.swarm.map.towers,
-        )
-        touching = tower_hit | uav_hit
-        began = touching & ~self._touching
-        self._touching = touching
-        if began.any() and self.mission.episode.end_on_collision:
-            # Out of the episode: the motors stop where it hit, and it drops from there.
-            self.active &= ~began
-            velocities = np.where(began[:, None], 0.0, self.state.velocities)
-            self.state = PointMassState(self.state.positions, velocities)
-        return began & tower_hit, began & ~tower_hit
-
-    def sense(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """What every vehicle's payload measures now: gas (n, k), nearest offset (n, 3) and
-        nearest clearance (n,), as in ``Swarm``'s readings (vehicles out after a crash are
-        no obstacle)."""
-        positions = self.state.positions
-        swarm = self.swarm
-        gas = swarm.sensors.read(swarm.map.plume, positions, self.noise_rng)
-        offset, clearance, _ = nearest_objects(
-            positions, self.active, self.mission.swarm.uav_radius, swarm.map.towers
-        )
-        return gas, offset, clearance
-
-
-class _Link:
-    """One way to reach a client: a TCP connection or a UDP peer, with its own parser.
-
-    Frames queue up and leave in one write per physics tick (``flush``), as a real
-    autopilot's serial or UDP buffer sends them: one syscall per link and tick instead of
-    one per frame, which is what made many vehicles fall behind real time.
-    """
-
-    def __init__(
-        self,
-        write: Callable[[list[bytes]], None],
-        name: str,
-        signing_key: bytes | None = None,
-        channel: int = TCP_CHANNEL,
-    ) -> None:
-        self.channel = channel
-        """The vehicle's MAVLink channel this link is on (its endpoint's): stream rates
-        are kept per channel."""
-        self._write = write
-        self._pending: list[bytes] = []
-        self.name = name
-        self.signing_key = signing_key
-        self.parser = _new_parser(signing_key)
-        self.has_layout = False
-        """Whether this link has been sent the payload's sensor layout."""
-        self.heard = False
-        """Whether a good frame came in on this link: ArduPilot sends STATUSTEXT only to a
-        channel that has heard from its client (a silent client gets none)."""
-
-    def send_bytes(self, data: bytes) -> None:
-        """Queue one frame; it leaves with the next ``flush``."""
-        self._pending.append(data)
-
-    def flush(self) -> None:
-        """Hand every queued frame to the socket, in order."""
-        if self._pending:
-            frames, self._pending = self._pending, []
-            self._write(frames)
-
-
-def _datagrams(frames: list[bytes]) -> list[bytes]:
-    """Whole frames packed into datagrams of at most MAX_DATAGRAM bytes (a larger frame
-    alone); MAVLink over UDP allows several frames per datagram and PX4 and ArduPilot
-    both send them so."""
-    out: list[bytes] = []
-    chunk: list[bytes] = []
-    size = 0
-    for frame in frames:
-        if chunk and size + len(frame) > MAX_DATAGRAM:
-            out.append(b"".join(chunk))
-            chunk, size = [], 0
-        chunk.append(frame)
-        size += len(frame)
-    if chunk:
-        out.append(b"".join(chunk))
-    return out
-
-
-def _new_parser(signing_key: bytes | None = None) -> mavlink.MAVLink:
-    parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
-    parser.robust_parsing = True
-    if signing_key is not None:
-        # pymavlink then checks every frame's signature (and its timestamp against replay);
-        # with no allow_unsigned_callback an unsigned frame is refused too.
-        parser.signing.secret_key = signing_key
-    return parser
-
-
-def _signing_timestamp() -> int:
-    """MAVLink 2 signing time: 10 µs units since 2015-01-01 00:00 UTC."""
-    return int((time.time() - 1420070400) * 100_000)
+def _check_rates(n: int, speedup: float, physics_rate: float, payload_rate: float) -> None:
+    """Raise ValueError, naming the argument, for a vehicle count or rate out of range."""
+    if not 1 <= n <= 254:
+        raise ValueError(f"n_vehicles: expected 1..254 (one MAVLink system id each), got {n}")
+    if not speedup > 0:
+        raise ValueError(f"speedup: expected > 0, got {speedup}")
+    if not physics_rate > 0:
+        raise ValueError(f"physics_rate: expected > 0 Hz, got {physics_rate}")
+    if not payload_rate >= 0:
+        raise ValueError(f"payload_rate: expected >= 0 Hz (0: off), got {payload_rate}")
 
 
 @dataclass
@@ -406,7 +111,7 @@ class _Vehicle:
     index: int
     autopilot: Autopilot
     counters: LinkCounters = field(default_factory=LinkCounters)
-    links: list[_Link] = field(default_factory=list)
+    links: list[Link] = field(default_factory=list)
     last_log: float = -LOG_PERIOD
 
 
@@ -418,7 +123,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
         self.vehicle = vehicle
         self.fixed = fixed
         self.transport: asyncio.DatagramTransport | None = None
-        self.peers: dict[tuple[str, int], _Link] = {}
+        self.peers: dict[tuple[str, int], Link] = {}
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         # asyncio hands a datagram endpoint a DatagramTransport.
@@ -426,13 +131,13 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
         if self.fixed is not None:
             self._peer(self.fixed)
 
-    def _peer(self, addr: tuple[str, int]) -> _Link:
+    def _peer(self, addr: tuple[str, int]) -> Link:
         link = self.peers.get(addr)
         if link is None:
             if len(self.peers) >= MAX_UDP_PEERS:
                 oldest = next(a for a in self.peers if a != self.fixed)
                 self.vehicle.links.remove(self.peers.pop(oldest))
-            link = _Link(
+            link = Link(
                 lambda frames: self._sendto(frames, addr),
                 f"udp {addr[0]}:{addr[1]}",
                 self.server.signing_key,
@@ -444,7 +149,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
 
     def _sendto(self, frames: list[bytes], addr: tuple[str, int]) -> None:
         if self.transport is not None:
-            for datagram in _datagrams(frames):
+            for datagram in datagrams(frames):
                 self.transport.sendto(datagram, addr)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
@@ -482,34 +187,22 @@ class MavlinkServer:
         once; ``arducopter-sitl`` boots as the ArduCopter SITL does); the delays, vehicle
         seconds from boot to a GPS fix, a good position estimate, home, passing sensor
         checks and streaming, and the RC's throttle (``AutopilotConfig``) override it."""
-        if profile not in PROFILES:
-            raise ValueError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
-        given = {
-            "gps_delay": gps_delay,
-            "ekf_delay": ekf_delay,
-            "home_delay": home_delay,
-            "prearm_delay": prearm_delay,
-            "telemetry_delay": telemetry_delay,
-            "rc_throttle": rc_throttle,
-        }
-        startup: dict[str, float] = {
-            **PROFILES[profile],
-            **{k: v for k, v in given.items() if v is not None},
-        }
+        startup = _startup(
+            profile,
+            gps_delay=gps_delay,
+            ekf_delay=ekf_delay,
+            home_delay=home_delay,
+            prearm_delay=prearm_delay,
+            telemetry_delay=telemetry_delay,
+            rc_throttle=rc_throttle,
+        )
         n = mission.swarm.n_uavs if n_vehicles is None else n_vehicles
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key: a MAVLink 2 key is 32 bytes, got {len(signing_key)}")
         self.signing_key = signing_key
         """With a key, every frame out is signed, and unsigned or wrongly signed frames in
         are dropped (``LinkCounters.bad_signature``)."""
-        if not 1 <= n <= 254:
-            raise ValueError(f"n_vehicles: expected 1..254 (one MAVLink system id each), got {n}")
-        if not speedup > 0:
-            raise ValueError(f"speedup: expected > 0, got {speedup}")
-        if not physics_rate > 0:
-            raise ValueError(f"physics_rate: expected > 0 Hz, got {physics_rate}")
-        if not payload_rate >= 0:
-            raise ValueError(f"payload_rate: expected >= 0 Hz (0: off), got {payload_rate}")
+        _check_rates(n, speedup, physics_rate, payload_rate)
         self.ports = ports if ports is not None else PortPlan()
         self.ports.check(n)
         self.mission = mission
@@ -518,31 +211,9 @@ class MavlinkServer:
         self.dt = 1.0 / physics_rate
         self.world = SimWorld(mission, n, np.random.default_rng(seed))
         origin = mission.area.origin
-        self.vehicles = []
-        for i, home in enumerate(self.world.homes):
-            config = AutopilotConfig(
-                system_id=i + 1,
-                flavour=flavour,
-                origin=(origin.lat, origin.lon, origin.alt),
-                home_enu=(float(home[0]), float(home[1]), float(home[2])),
-                max_speed=mission.safety.max_speed,
-                max_altitude=mission.area.altitude.max,
-                max_accel=mission.safety.max_accel,
-                gps_delay=startup.get("gps_delay", 0.0),
-                ekf_delay=startup.get("ekf_delay", 0.0),
-                home_delay=startup.get("home_delay"),
-                prearm_delay=startup.get("prearm_delay"),
-                telemetry_delay=startup.get("telemetry_delay", 0.0),
-                rc_throttle=round(startup.get("rc_throttle", 1500)),
-            )
-            autopilot = Autopilot(config)
-            if signing_key is not None:
-                autopilot.mav.signing.secret_key = signing_key
-                autopilot.mav.signing.sign_outgoing = True
-                autopilot.mav.signing.timestamp = _signing_timestamp()
-            vehicle = _Vehicle(i, autopilot)
-            autopilot.add_command(SIM_CMD_RESET, functools.partial(self._cmd_sim_reset, vehicle))
-            self.vehicles.append(vehicle)
+        self.vehicles = [
+            self._new_vehicle(i, home, startup) for i, home in enumerate(self.world.homes)
+        ]
         self.now = 0.0
         """Vehicle-clock seconds since start."""
         self.payload_rate = payload_rate
@@ -551,17 +222,47 @@ class MavlinkServer:
         self._next_payload = 0.0
         self._next_layout = 0.0
         self.late_ticks = 0
+        """Ticks the clock ran more than a quarter second of wall time late."""
         self._ticks = 0
         self._reset_tick = -1
         """The tick of the last world reset: at most one per tick, so that a flood of
         resets cannot hold up the clock."""
-        """Ticks the clock ran more than a quarter second of wall time late."""
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._closers: list[Callable[[], None]] = []
         self._client_tasks: set[asyncio.Task[None]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
+
+    def _new_vehicle(self, i: int, home: FloatArray, startup: dict[str, float]) -> _Vehicle:
+        """Vehicle i (system id i + 1) on the ground at ``home``, its autopilot signing
+        with the server's key and answering SIM_CMD_RESET."""
+        mission = self.mission
+        origin = mission.area.origin
+        config = AutopilotConfig(
+            system_id=i + 1,
+            flavour=self.flavour,
+            origin=(origin.lat, origin.lon, origin.alt),
+            home_enu=(float(home[0]), float(home[1]), float(home[2])),
+            max_speed=mission.safety.max_speed,
+            max_altitude=mission.area.altitude.max,
+            max_accel=mission.safety.max_accel,
+            gps_delay=startup.get("gps_delay", 0.0),
+            ekf_delay=startup.get("ekf_delay", 0.0),
+            home_delay=startup.get("home_delay"),
+            prearm_delay=startup.get("prearm_delay"),
+            telemetry_delay=startup.get("telemetry_delay", 0.0),
+            rc_throttle=round(startup.get("rc_throttle", 1500)),
+        )
+        autopilot = Autopilot(config)
+        signing_key = self.signing_key
+        if signing_key is not None:
+            autopilot.mav.signing.secret_key = signing_key
+            autopilot.mav.signing.sign_outgoing = True
+            autopilot.mav.signing.timestamp = signing_timestamp()
+        vehicle = _Vehicle(i, autopilot)
+        autopilot.add_command(SIM_CMD_RESET, functools.partial(self._cmd_sim_reset, vehicle))
+        return vehicle
 
     # ---------------------------------------------------------------- running
 
@@ -673,7 +374,7 @@ class MavlinkServer:
         if task is not None:
             self._client_tasks.add(task)
             task.add_done_callback(self._client_tasks.discard)
-        link = _Link(send, f"tcp {peer}", self.signing_key, TCP_CHANNEL)
+        link = Link(send, f"tcp {peer}", self.signing_key, TCP_CHANNEL)
         vehicle.links.append(link)
         vehicle.counters.clients += 1
         self._writers.add(writer)
@@ -692,14 +393,14 @@ class MavlinkServer:
             self._writers.discard(writer)
             writer.close()
 
-    def _receive(self, vehicle: _Vehicle, link: _Link, data: bytes) -> None:
+    def _receive(self, vehicle: _Vehicle, link: Link, data: bytes) -> None:
         """Parse a chunk from one link and hand its good frames to the autopilot."""
         counters = vehicle.counters
         try:
             messages = link.parser.parse_buffer(data) or []
         except Exception as exc:  # pymavlink raises on some malformed input even when robust
             counters.bad_data += 1
-            link.parser = _new_parser(link.signing_key)
+            link.parser = new_parser(link.signing_key)
             self._log_bad(vehicle, f"parser error on {link.name}: {exc}")
             return
         autopilot = vehicle.autopilot
