@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from missions import MissionError, load_mission
-from sim_vehicle.autopilot import PROFILES
+from sim_vehicle.autopilot_config import PROFILES
 from sim_vehicle.mavlink import SIM_CMD_RESET, MavlinkServer, PortPlan
 
 
@@ -103,6 +103,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="ardupilot")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle time / wall time")
     p.add_argument("--physics-rate", type=float, default=50.0, help="physics steps per second")
+    _add_endpoint_args(p)
+    p.add_argument(
+        "--payload-rate",
+        type=float,
+        default=5.0,
+        help="payload messages (gas, nearest object, neighbours) per second, 0 for none",
+    )
+    _add_startup_args(p)
+    p.add_argument("--seed", type=int, default=0, help="seed of the world (map, homes)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("-v", "--verbose", action="store_true", help="log bad input and events")
+    return p
+
+
+def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
+    """The endpoints' ports and MAVLink 2 signing."""
     p.add_argument(
         "--base-port", type=_port, default=5760, help="TCP server of vehicle i: P + 10 i (or off)"
     )
@@ -121,12 +137,10 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="file with a 32-byte MAVLink 2 signing key: sign every frame, refuse unsigned ones",
     )
-    p.add_argument(
-        "--payload-rate",
-        type=float,
-        default=5.0,
-        help="payload messages (gas, nearest object, neighbours) per second, 0 for none",
-    )
+
+
+def _add_startup_args(p: argparse.ArgumentParser) -> None:
+    """The start-up profile, the delays that override it and the RC's throttle."""
     p.add_argument(
         "--profile",
         choices=tuple(PROFILES),
@@ -174,10 +188,6 @@ def _parser() -> argparse.ArgumentParser:
         help="the RC's throttle stick in µs when no RC override holds it (default 1500: "
         "LOITER hovers; ArduCopter SITL: 1000, LOITER descends)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the world (map, homes)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("-v", "--verbose", action="store_true", help="log bad input and events")
-    return p
 
 
 def _read_key(path: Path) -> bytes:
