@@ -28,14 +28,17 @@ from companion.offline.evaluate import (
 )
 from companion.offline.plots import plot_final_positions, plot_scores
 from companion.offline.train import train
+from companion.onboard.episodes import fly_episodes
 from companion.onboard.link import LinkError
 from missions import NO_SAFETY, Mission, MissionError, load_mission, parse_overrides
 
 if TYPE_CHECKING:
     from companion.core.policy import ActorCritic
     from companion.onboard.agent import Agent, FlyOptions
+    from companion.onboard.learner import OnboardLearner
     from companion.onboard.link import VehicleLink
     from companion.onboard.swarm_link import SwarmLink
+    from fedserver.client import BackgroundClient
 
 DEFAULT_MISSION = "paper_gas_search"
 _Commands = argparse._SubParsersAction  # the sub-command registry of the top parser
@@ -68,6 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_fly(sub)
     _add_demo(sub)
     _add_experiment(sub)
+    _add_swarm(sub)
     return p
 
 
@@ -202,6 +206,14 @@ def _add_fly(sub: _Commands) -> None:
     )
     f.add_argument("--log", type=Path, help="flight log, JSON lines")
     f.add_argument("--summary", type=Path, help="write the summary JSON here")
+    f.add_argument(
+        "--control",
+        choices=("none", "stdio"),
+        default="none",
+        help='stdio: fly one episode per JSON line on stdin ({"episode": K}; '
+        '{"stop": true} lands and ends), the flight log as JSON lines on stdout '
+        "(how companion swarm drives its companions)",
+    )
     _add_safety(f)
     _add_set(f)
     f.set_defaults(func=_cmd_fly)
@@ -217,6 +229,71 @@ def _add_demo(sub: _Commands) -> None:
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
     d.add_argument("--tensorboard", type=Path, metavar="DIR", help=TENSORBOARD_HELP)
     d.set_defaults(func=_cmd_demo)
+
+
+def _add_swarm(sub: _Commands) -> None:
+    s = sub.add_parser(
+        "swarm",
+        help="the whole system: a fedserver, the vehicles and one companion process per UAV,"
+        " flying and learning episode after episode, with a ground-station page",
+    )
+    s.add_argument("--mission", default="quick", help="mission file or bundled name")
+    s.add_argument("-n", "--uavs", type=int, default=None, help="UAVs (default: the mission's)")
+    s.add_argument("--episodes", type=int, default=100)
+    s.add_argument(
+        "--learn",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="learn on board and federate (default); --no-learn flies --model (or gradient)",
+    )
+    s.add_argument("--model", type=Path, help="checkpoint to start from (or to fly)")
+    s.add_argument("--speedup", type=float, default=10.0, help="simulator time / wall time")
+    s.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    s.add_argument(
+        "--vehicle",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="fly these autopilots (pymavlink URLs, one per UAV) instead of the simulator; "
+        "each episode is a sortie the operator starts with Enter",
+    )
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", type=Path, required=True, help="run folder (resumed when there)")
+    s.add_argument("--page-port", type=int, default=0, help="ground-station page port (0: any)")
+    s.add_argument("--no-page", action="store_true", help="no ground-station page")
+    s.add_argument("--no-progress", action="store_true")
+    _add_safety(s)
+    _add_set(s)
+    s.set_defaults(func=_cmd_swarm)
+
+
+def _cmd_swarm(args: argparse.Namespace) -> int:
+    from companion.swarm.run import SwarmOptions, run_swarm
+
+    _positive("episodes", args.episodes)
+    _positive("uavs", args.uavs)
+    if not args.speedup > 0:
+        raise ValueError(f"--speedup must be positive, got {args.speedup}")
+    for url in args.vehicle:
+        _check_url("pymavlink", url)
+    opts = SwarmOptions(
+        out=args.out,
+        mission=args.mission,
+        n=args.uavs,
+        episodes=args.episodes,
+        learn=args.learn,
+        model=args.model,
+        speedup=args.speedup if not args.vehicle else 1.0,
+        flavour=args.flavour,
+        vehicles=list(args.vehicle),
+        seed=args.seed,
+        overrides=parse_overrides(args.set),
+        no_safety=args.no_safety,
+        page=not args.no_page,
+        page_port=args.page_port,
+        progress=not args.no_progress,
+    )
+    return run_swarm(opts)
 
 
 def _add_safety(p: argparse.ArgumentParser) -> None:
@@ -418,6 +495,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         link.close()
     if args.summary is not None:
         args.summary.write_text(json.dumps(summary, indent=2))
+    if args.control == "stdio":  # stdout is the JSON channel
+        return 0
     _print_summary({k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
     return 0 if summary["end_reason"] in ("arrived", "time_limit") else 1
 
@@ -504,6 +583,8 @@ def _fly_with(
             learner = OnboardLearner(
                 policy, mission, federation=background, checkpoint=args.checkpoint
             )
+            if background is not None and args.model is None and not _resumed(args):
+                _start_from_global(learner, background)
         if args.swarm_listen is not None:
             swarm = _swarm_link(args, link, mission)
         virtual = None
@@ -512,6 +593,22 @@ def _fly_with(
 
             virtual = VirtualGas(mission, np.random.default_rng(0))
         progress = _ProgressLine()
+        if args.control == "stdio":
+            return fly_episodes(
+                lambda log: Agent(
+                    link,
+                    mission,
+                    options,
+                    policy=policy,
+                    learner=learner,
+                    virtual_gas=virtual,
+                    log_file=log,
+                    progress=progress,
+                    swarm=swarm,
+                ),
+                learner,
+                background,
+            )
         agent = Agent(
             link,
             mission,
@@ -534,6 +631,19 @@ def _fly_with(
             learner.close()
         if background is not None:
             background.close()
+
+
+def _resumed(args: argparse.Namespace) -> bool:
+    return args.checkpoint is not None and args.checkpoint.exists()
+
+
+def _start_from_global(learner: OnboardLearner, background: BackgroundClient) -> None:
+    """A fresh on-board model starts from the server's current global model (its own
+    random weights would be refused as out of bounds against the server's)."""
+    model = background.client.fetch_model()
+    if model is None:
+        raise LinkError("the federation server sent no global model")
+    learner.adopt_global(model.arrays, model.version)
 
 
 def _run_resumable(agent: Agent) -> dict[str, Any]:

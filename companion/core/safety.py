@@ -84,6 +84,31 @@ def obstacle_filter(
     return _replace_unsafe(actions, unsafe)
 
 
+def clear_column(
+    position: np.ndarray, neighbours: np.ndarray, min_separation: float, speed: float
+) -> np.ndarray:
+    """(3,) a horizontal velocity at ``speed`` away from every neighbour (m, 3) closer than
+    ``min_separation`` horizontally, above or below included (the landing column): the
+    closest pushes the most, one exactly above sends east; zeros when the column is clear."""
+    if neighbours.shape[0] == 0:
+        return np.zeros(3)
+    offsets = position[None, :2] - neighbours[:, :2]
+    dist = np.linalg.norm(offsets, axis=1)
+    close = dist < min_separation
+    if not close.any():
+        return np.zeros(3)
+    unit = np.where(
+        dist[close, None] > 1e-6,
+        offsets[close] / np.maximum(dist[close, None], 1e-6),
+        np.array([1.0, 0.0]),
+    )
+    away = (unit * (min_separation - dist[close, None])).sum(axis=0)
+    norm = float(np.linalg.norm(away))
+    if norm < 1e-9:
+        away, norm = np.array([1.0, 0.0]), 1.0
+    return np.array([*(away / norm * speed), 0.0])
+
+
 def predicted_paths(
     velocities: np.ndarray, speed: float, horizon_s: float, max_accel: float, samples: int = 4
 ) -> np.ndarray:

@@ -38,7 +38,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, Literal, Protocol
 
@@ -48,11 +48,13 @@ import torch
 from companion.core.actions import N_ACTIONS, velocity_setpoints
 from companion.core.geofence import Geofence
 from companion.core.perception import build_state, onboard_arrived, reward
+from companion.core.safety import clear_column
 from companion.core.step import gradient_actions, intended_actions, perception_config, safe_actions
 from companion.onboard.autopilot_fence import install_autopilot_fence
 from companion.onboard.learner import OnboardLearner
 from companion.onboard.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
 from companion.onboard.swarm_link import SwarmLink
+from companion.onboard.tally import EpisodeTally
 from companion.onboard.virtual_gas import VirtualGas
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, arrival_concentration, make_plume
@@ -157,7 +159,7 @@ class Agent:
         policy: PolicyLike | None = None,
         learner: OnboardLearner | None = None,
         virtual_gas: VirtualGas | None = None,
-        log_file: Path | None = None,
+        log_file: Path | IO[str] | None = None,
         seed: int = 0,
         progress: Callable[[str], None] | None = None,
         swarm: SwarmLink | None = None,
@@ -188,7 +190,9 @@ class Agent:
         self._shared = _Shared()
         self.interventions: Counter[str] = Counter()
         self.events: list[dict[str, Any]] = []
-        self._log: IO[str] | None = log_file.open("w") if log_file is not None else None
+        self._owns_log = isinstance(log_file, Path)
+        self._log: IO[str] | None = log_file.open("w") if isinstance(log_file, Path) else log_file
+        self.tally = EpisodeTally(mission.episode.max_steps, self.cfg.arrival_reward)
         self.max_excursion = 0.0
         self._t0_wall = time.monotonic()
         self._streamer: threading.Thread | None = None
@@ -217,7 +221,7 @@ class Agent:
             self._intervene("link_error", str(err))
         finally:
             self._release()
-        if end_reason in ("arrived", "time_limit"):
+        if end_reason in ("arrived", "time_limit", "stopped"):
             self._finish()
         summary = {
             "reached_source": reached_at is not None,
@@ -232,6 +236,7 @@ class Agent:
             "decision_latency_ms_p99": _pct(self._decision_lag_ms, 99),
             "setpoint_jitter_ms_p99": self._jitter_ms(),
             "flavour": self.link.flavour,
+            "episode": self.tally.row(),
             "learning": None
             if self.learner is None
             else {
@@ -253,7 +258,7 @@ class Agent:
             else [round(float(v), 3) for v in self.link.telemetry().pos_enu],  # type: ignore[union-attr]
         }
         self._event("summary", **summary)
-        if self._log is not None:
+        if self._log is not None and self._owns_log:
             self._log.close()
         return summary
 
@@ -373,6 +378,11 @@ class Agent:
             self._shared.in_control = True
         self._event("in_control", mode=link.telemetry().mode)
 
+    def request_stop(self) -> None:
+        """End the search now and land (from any thread; ``companion swarm``'s Ctrl-C)."""
+        self.opt = replace(self.opt, end="land")
+        self._stop_commanding("stopped")
+
     def request_resume(self) -> None:
         """Ask the companion to take control back after an operator override (from any
         thread; ``companion fly`` maps SIGUSR1 to it). Without a request it never does."""
@@ -437,6 +447,7 @@ class Agent:
             self._learn(state, readings, arrived)
             if arrived:
                 arrived_ms = tel.time_boot_ms
+                self.tally.arrived()
                 self.arrived_position = _r(tel.pos_enu)
                 self._event("arrived", position=self.arrived_position)
                 self._command(np.zeros(3))
@@ -453,17 +464,30 @@ class Agent:
             self._decision_lag_ms.append(1e3 * (time.monotonic() - tel.received_wall))
             if self.learner is not None:
                 self.learner.record(state, action, logp, value, action == wanted)
-                self._move = (action, readings.gas)
-            self._event("decision", t=elapsed_s, pos=_r(tel.pos_enu), action=int(action))
+            self._move = (action, readings.gas)
+            self.tally.decided()
+            self._event(
+                "decision",
+                t=elapsed_s,
+                pos=_r(tel.pos_enu),
+                action=int(action),
+                gas=round(float(np.mean(readings.gas)), 5),
+                score=round(self.tally.score, 4),
+                mode=tel.mode,
+            )
 
     def _learn(self, state: np.ndarray, readings: LiveReadings, arrived: bool) -> None:
         """On-board learning: the last move's reward and ``state``, then updates taken in."""
+        if self._move is not None:
+            r, collided = self.move_reward(self._move, readings)
+            self.tally.move(r, collided)
+            if collided:
+                self._intervene("collision", "ranging clearance within the UAV's radius")
+            if self.learner is not None and self.learner.pending:
+                self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
+        self._move = None
         if self.learner is None:
             return
-        if self.learner.pending and self._move is not None:
-            r, collided = self.move_reward(self._move, readings)
-            self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
-        self._move = None
         self.learner.poll()
         for diagnostics in self.learner.take_diagnostics():
             self._event("ppo_update", **diagnostics)
@@ -579,24 +603,10 @@ class Agent:
         neighbours = tel.neighbours
         if self.swarm is not None:
             neighbours = np.vstack([neighbours, self.swarm.neighbours()[0]])
-        if tel.pos_enu is None or neighbours.shape[0] == 0:
+        if tel.pos_enu is None:
             return np.zeros(3)
-        offsets = tel.pos_enu[None, :2] - neighbours[:, :2]
-        dist = np.linalg.norm(offsets, axis=1)
-        close = dist < self.mission.safety.min_separation
-        if not close.any():
-            return np.zeros(3)
-        # Away from each close neighbour, the closest the most; exactly above: east.
-        unit = np.where(
-            dist[close, None] > 1e-6,
-            offsets[close] / np.maximum(dist[close, None], 1e-6),
-            np.array([1.0, 0.0]),
-        )
-        away = (unit * (self.mission.safety.min_separation - dist[close, None])).sum(axis=0)
-        norm = float(np.linalg.norm(away))
-        if norm < 1e-9:
-            away, norm = np.array([1.0, 0.0]), 1.0
-        return np.array([*(away / norm * 0.5 * self.mission.episode.speed), 0.0])
+        speed = 0.5 * self.mission.episode.speed
+        return clear_column(tel.pos_enu, neighbours, self.mission.safety.min_separation, speed)
 
     def swarm_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """This vehicle's position and its intended velocity, for the other companions:

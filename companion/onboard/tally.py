@@ -1,0 +1,46 @@
+"""One live episode's score as the offline trainer counts it (``companion.offline.flight``):
+the sum of Algorithm 2's rewards of the moves flown (the collision penalty in place of a
+colliding move's), and on arrival the stay-at-target reward for every step left of the
+episode, as a UAV holding at the source would be paid. The same columns as ``companion
+train``'s episodes.csv, for ``companion swarm``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass
+class EpisodeTally:
+    """Counted by the live agent, one move at a time."""
+
+    max_steps: int
+    arrival_reward: float
+    score: float = 0.0
+    steps: int = 0
+    """Decisions flown."""
+    collisions: int = 0
+    steps_to_source: int | None = None
+
+    def move(self, reward: float, collided: bool) -> None:
+        """A flown move's reward, once the next readings are in."""
+        self.score += reward
+        self.collisions += int(collided)
+
+    def decided(self) -> None:
+        self.steps += 1
+
+    def arrived(self) -> None:
+        """The on-board test declared arrival: the remaining steps are paid as holding."""
+        if self.steps_to_source is None:
+            self.steps_to_source = self.steps
+            self.score += self.arrival_reward * max(0, self.max_steps - self.steps)
+
+    def row(self) -> dict[str, Any]:
+        return {
+            "score": round(self.score, 4),
+            "reached": self.steps_to_source is not None,
+            "steps_to_source": self.steps_to_source,
+            "collisions": self.collisions,
+            "env_steps": self.steps,
+        }
