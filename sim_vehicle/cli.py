@@ -48,6 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             prearm_delay=args.prearm_delay,
             telemetry_delay=args.telemetry_delay,
             rc_throttle=args.rc_throttle,
+            truth_file=args.truth,
         )
         asyncio.run(_serve(server, args.duration))
     except (MissionError, ValueError, OSError) as exc:
@@ -130,6 +131,13 @@ def _add_endpoint_args(p: argparse.ArgumentParser) -> None:
         type=_port,
         default=14640,
         help="vehicle i answers UDP on P + i (or off)",
+    )
+    p.add_argument(
+        "--truth",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="append each map's ground truth (source, towers, terrain, homes) as JSON lines",
     )
     p.add_argument(
         "--signing-key",

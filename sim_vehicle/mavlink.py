@@ -20,12 +20,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import json
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import cast
 
 import numpy as np
@@ -182,11 +184,15 @@ class MavlinkServer:
         prearm_delay: float | None = None,
         telemetry_delay: float | None = None,
         rc_throttle: int | None = None,
+        truth_file: Path | None = None,
     ) -> None:
-        """``profile`` names a start-up (``PROFILES``: ``instant``, the default, is ready at
-        once; ``arducopter-sitl`` boots as the ArduCopter SITL does); the delays, vehicle
-        seconds from boot to a GPS fix, a good position estimate, home, passing sensor
-        checks and streaming, and the RC's throttle (``AutopilotConfig``) override it."""
+        """``truth_file``: each map's ground truth (``SimWorld.truth``) is appended there as a JSON
+        line, at start and after every world reset, for a client that judges success (``companion
+        swarm``); nothing of it goes over MAVLink. ``profile`` names a start-up (``PROFILES``:
+        ``instant``, the default, is ready at once; ``arducopter-sitl`` boots as the ArduCopter
+        SITL does); the delays, vehicle seconds from boot to a GPS fix, a good position estimate,
+        home, passing sensor checks and streaming, and the RC's throttle (``AutopilotConfig``)
+        override it."""
         startup = _startup(
             profile,
             gps_delay=gps_delay,
@@ -228,6 +234,8 @@ class MavlinkServer:
         """The tick of the last world reset: at most one per tick, so that a flood of
         resets cannot hold up the clock."""
         self._stop: asyncio.Event | None = None
+        self.truth_file = truth_file
+        self._write_truth()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._closers: list[Callable[[], None]] = []
@@ -558,11 +566,17 @@ class MavlinkServer:
             return mavlink.MAV_RESULT_DENIED
         self._reset_tick = self._ticks
         homes = self.world.reset(new_map)
+        self._write_truth()
         for other in self.vehicles:
             other.autopilot.reset(homes[other.index])
             other.autopilot.episode_report(self.world.episode, self.world.map_number)
         log.info("episode %d on map %d", self.world.episode, self.world.map_number)
         return mavlink.MAV_RESULT_ACCEPTED
+
+    def _write_truth(self) -> None:
+        if self.truth_file is not None:
+            with self.truth_file.open("a") as fh:
+                fh.write(json.dumps(self.world.truth()) + "\n")
 
     def _broadcast_events(self, vehicle: _Vehicle, messages: list[Message]) -> None:
         """Events to every link; ArduPilot's STATUSTEXTs only to links that have heard from

@@ -79,6 +79,27 @@ class SimWorld:
         self.episode += 1
         return self.homes.copy()
 
+    def truth(self) -> dict[str, object]:
+        """This map's ground truth as JSON-ready lists: episode, map number, sources (ENU)
+        and strengths, towers, terrain hills, and the vehicles' homes."""
+        m = self.swarm.map
+        return {
+            "episode": self.episode,
+            "map": self.map_number,
+            "sources": np.round(m.sources, 4).tolist(),
+            "strengths": m.strengths.tolist(),
+            "towers": {
+                "centres": np.round(m.towers.centres, 4).tolist(),
+                "radius": m.towers.radius,
+            },
+            "terrain": {
+                "centres": np.round(m.terrain.centres, 4).tolist(),
+                "sigmas": m.terrain.sigmas.tolist(),
+                "heights": m.terrain.heights.tolist(),
+            },
+            "homes": np.round(self.homes, 4).tolist(),
+        }
+
     def place(self, i: int, east_north: tuple[float, float] | None = None) -> FloatArray:
         """Put vehicle i on the ground at ``east_north`` (default: its home), active again.
 

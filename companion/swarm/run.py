@@ -211,6 +211,7 @@ class SwarmRun:
             threading.Thread(target=self._watch_server, name="fed-watch", daemon=True).start()
 
     def _stop_all(self) -> None:
+        self.state.running = False  # the server's watcher restarts nothing from here on
         for child in self.companions:
             child.send({"stop": True})
         deadline = time.monotonic() + 30.0

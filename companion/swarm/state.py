@@ -188,7 +188,7 @@ class SwarmState:
             "score": round(score, 4),
             "score_avg100": round(float(np.mean([*mine, score])), 4),
             "reached": int(bool(rep.get("reached", False))),
-            "steps_to_source": rep.get("steps_to_source", ""),
+            "steps_to_source": -1 if rep.get("steps_to_source") is None else rep["steps_to_source"],
             "success": int(success),
             "collisions": collisions,
             "bytes_sent": rep.get("bytes_sent", 0),
