@@ -8,8 +8,8 @@ search at once with a landing and then the program. On stdout: ``{"event": "cont
 "ready": true}`` when the companion takes commands, every event of the flight log as it
 happens (``decision`` carries the position, the mean gas reading, the score so far and
 the mode), and after each episode ``{"event": "episode_done", "episode": K, ...}`` with
-its score, arrival, steps, collisions, final position and the bytes the federation client
-moved, then ``{"event": "model", "version": V}``.
+its score, arrival, steps, collisions, final position, the bytes the federation client moved
+and the uploads the server acknowledged, then ``{"event": "model", "version": V}``.
 """
 
 from __future__ import annotations
@@ -104,7 +104,15 @@ def fly_episodes(
                 "final_position_enu": summary["final_position_enu"],
                 "bytes_sent": 0 if client is None else client.bytes_sent,
                 "bytes_received": 0 if client is None else client.bytes_received,
+                "uploads_acked": _acked(background),
             }
         )
         emit({"event": "model", "version": None if learner is None else learner.global_version})
     return {**last, "end_reason": "episodes_done", "episodes_flown": flown}
+
+
+def _acked(background: BackgroundClient | None) -> int:
+    """Uploads the server has acknowledged as accepted to this process so far."""
+    if background is None:
+        return 0
+    return sum(1 for r in list(background.receipts) if r.status == "accepted")
