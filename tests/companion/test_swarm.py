@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/companion/pagehelpers.py
-import pagehelpers  # noqa: E402
+import pagehelpers
 
-from companion.offline.train import CSV_FIELDS as TRAIN_FIELDS  # noqa: E402
+from companion.offline.train import CSV_FIELDS as TRAIN_FIELDS
 
 ROOT = Path(__file__).resolve().parents[2]
 
