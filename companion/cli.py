@@ -595,6 +595,7 @@ def _fly_with(
         progress = _ProgressLine()
         if args.control == "stdio":
             return fly_episodes(
+                link,
                 lambda log: Agent(
                     link,
                     mission,

@@ -24,6 +24,7 @@ from typing import IO, TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from companion.onboard.agent import Agent
     from companion.onboard.learner import OnboardLearner
+    from companion.onboard.link import VehicleLink
     from fedserver.client import BackgroundClient
 
 
@@ -62,6 +63,7 @@ class _Commands:
 
 
 def fly_episodes(
+    link: VehicleLink,
     make_agent: Callable[[IO[str]], Agent],
     learner: OnboardLearner | None,
     background: BackgroundClient | None,
@@ -88,6 +90,8 @@ def fly_episodes(
         if command is None:
             break
         episode = int(command.get("episode", flown))
+        if flown:  # the vehicle was moved (a reset, a new sortie): its new home first
+            link.forget_home()
         agent = make_agent(out)
         commands.running(agent)
         summary = agent.run()

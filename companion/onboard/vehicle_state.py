@@ -218,6 +218,13 @@ class VehicleState:
             self._home = True
             self._home_amsl = amsl
 
+    def forget_home(self) -> None:
+        """Home is unknown again (the vehicle was moved: a simulator's episode reset, a new
+        sortie); the next HOME_POSITION sets it."""
+        with self._lock:
+            self._home = False
+            self._home_amsl = None
+
     def take_sys_status(self, present: int, health: int, battery_remaining: int) -> None:
         """SYS_STATUS: the pre-arm check, and the battery when it says (>= 0)."""
         with self._lock:
@@ -339,6 +346,10 @@ class StateReader:
 
     def telemetry(self) -> Telemetry:
         return self.state.snapshot()
+
+    def forget_home(self) -> None:
+        """Wait for a new HOME_POSITION before the next flight (the agent asks for it)."""
+        self.state.forget_home()
 
     def wait_position(self, after_ms: int, timeout: float) -> bool:
         """Block until a position with time_boot_ms >= ``after_ms`` has arrived (True), or

@@ -175,7 +175,9 @@ def leave_flights(flavour: str, directions: list[np.ndarray], seed: int) -> list
     return crossings
 
 
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize(
+    "flavour", [pytest.param("px4", marks=pytest.mark.slow), "ardupilot"]  # px4: 23 s
+)
 def test_the_geofence_is_never_crossed_by_a_policy_that_tries_to_leave(flavour: str) -> None:
     directions = [np.array(v, float) for v in ((1, 0, 1), (-1, -1, 0), (0, 1, -1))]
     assert leave_flights(flavour, directions, seed=20) == [0.0] * 3

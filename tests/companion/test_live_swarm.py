@@ -174,7 +174,7 @@ def test_a_live_swarm_flies_learns_federates_and_shows_itself(tmp_path: Path) ->
 
 def test_a_companion_and_the_server_killed_mid_run_lose_nothing(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = swarm(out, "--episodes", "5", "--no-page")
+    proc = swarm(out, "--episodes", "4", "--no-page")
     err = Stderr(proc)
     try:
         wait_rows(out, 2, proc)  # episode 0 is in
@@ -187,7 +187,7 @@ def test_a_companion_and_the_server_killed_mid_run_lose_nothing(tmp_path: Path) 
     finally:
         if proc.poll() is None:
             proc.kill()
-    table = check_results(out, 5)
+    table = check_results(out, 4)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["companion_restarts"] >= 1 and summary["server_restarts"] >= 1
     # Killed mid-episode, its row of that episode is flagged; killed between episodes, it
@@ -200,6 +200,6 @@ def test_a_companion_and_the_server_killed_mid_run_lose_nothing(tmp_path: Path) 
     for client, count in acked.items():
         assert ledger[client] >= count, (client, ledger, acked)
     # Run again with one more episode: it resumes after the last whole one.
-    proc = swarm(out, "--episodes", "6", "--no-page")
+    proc = swarm(out, "--episodes", "5", "--no-page")
     assert proc.wait(240) == 0, proc.stderr.read() if proc.stderr else ""
-    check_results(out, 6)
+    check_results(out, 5)

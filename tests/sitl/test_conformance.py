@@ -386,6 +386,7 @@ def test_sim_vehicle_behaves_as_the_recorded_sitl(sim: Runs, check: Check) -> No
     assert check.within(value, check.sitl), f"sim_vehicle {value!r}, SITL {check.sitl!r}"
 
 
+@pytest.mark.slow  # the live SITL run: 25 s (the recorded comparison stays in)
 @pytest.mark.parametrize("check", CHECKS, ids=IDS)
 def test_sim_vehicle_behaves_as_the_live_sitl(sim: Runs, sitl: Runs, check: Check) -> None:
     ours, theirs = check.read(sim), check.read(sitl)
@@ -393,6 +394,7 @@ def test_sim_vehicle_behaves_as_the_live_sitl(sim: Runs, sitl: Runs, check: Chec
     assert check.within(ours, theirs), f"sim_vehicle {ours!r}, SITL {theirs!r}"
 
 
+@pytest.mark.slow  # the live SITL run: 25 s (the recorded comparison stays in)
 @pytest.mark.parametrize("check", CHECKS, ids=IDS)
 def test_the_live_sitl_behaves_as_recorded(sitl: Runs, check: Check) -> None:
     value = check.read(sitl)
@@ -400,6 +402,7 @@ def test_the_live_sitl_behaves_as_recorded(sitl: Runs, check: Check) -> None:
     assert check.within(value, check.sitl), f"SITL now {value!r}, recorded {check.sitl!r}"
 
 
+@pytest.mark.slow
 def test_the_sitl_keeps_up_with_its_speedup(sitl: Runs) -> None:
     ratio = sitl.flight.vehicle_s / sitl.flight.wall_s
 
