@@ -89,7 +89,9 @@ class Sim:
         return str(self.server.vehicles[0].autopilot.mode.name)
 
 
-@pytest.fixture(params=["px4", "ardupilot"])
+# ArduPilot's flavour of these flights runs with -m slow: the default run flies the real
+# ArduCopter SITL instead (tests/sitl), which is what the simulated flavour stands in for.
+@pytest.fixture(params=["px4", pytest.param("ardupilot", marks=pytest.mark.slow)])
 def sim(request: pytest.FixtureRequest) -> Iterator[Sim]:
     s = Sim(request.param)
     yield s

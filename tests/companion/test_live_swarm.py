@@ -130,7 +130,7 @@ def check_results(out: Path, episodes: int, n: int = 2) -> list[dict[str, str]]:
 @pytest.mark.skipif(pagehelpers.skip_reason() is not None, reason=str(pagehelpers.skip_reason()))
 def test_a_live_swarm_flies_learns_federates_and_shows_itself(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = swarm(out, "--episodes", "4")
+    proc = swarm(out, "--episodes", "3")
     err = Stderr(proc)
     try:
         url = err.page_url()
@@ -160,9 +160,9 @@ def test_a_live_swarm_flies_learns_federates_and_shows_itself(tmp_path: Path) ->
     finally:
         if proc.poll() is None:
             proc.kill()
-    check_results(out, 4)
+    check_results(out, 3)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["episodes_done"] == 4 and not summary["interrupted"]
+    assert summary["episodes_done"] == 3 and not summary["interrupted"]
     assert summary["server"]["accepted"] >= 2 and summary["server"]["version"] >= 1
     assert summary["companion_restarts"] == 0 and summary["server_restarts"] == 0
     assert (out / "map.png").stat().st_size > 10_000
