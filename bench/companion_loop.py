@@ -59,8 +59,7 @@ import torch
 
 from companion.core.policy import ActorCritic
 from companion.core.ppo import PPO, PPOConfig, RolloutBuffer
-from companion.core.step import make_policy
-from companion.core.weights import load_checkpoint
+from companion.core.step import load_policy, make_policy
 from companion.onboard.agent import Agent, FlyOptions
 from companion.onboard.learner import OnboardLearner
 from companion.onboard.link import MavlinkLink
@@ -71,10 +70,7 @@ CHECKPOINT = Path(__file__).parent.parent / "tests" / "data" / "quick_frl_rules.
 
 
 def _policy(mission: Mission) -> ActorCritic:
-    weights, meta = load_checkpoint(CHECKPOINT)
-    policy = make_policy(mission, 1, int(meta["obs_dim"]), seed=0)
-    policy.set_weights(0, weights)
-    return policy
+    return load_policy(CHECKPOINT, mission)[0]
 
 
 class _TimedLearner(OnboardLearner):
