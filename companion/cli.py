@@ -191,6 +191,12 @@ def _add_fly(sub: _Commands) -> None:
         help="wall s to wait for the autopilot to be ready and to accept GUIDED/ARM "
         "(a cold ArduCopter takes ~42 vehicle s)",
     )
+    _add_fly_swarm_and_output(f)
+    f.set_defaults(func=_cmd_fly)
+
+
+def _add_fly_swarm_and_output(f: argparse.ArgumentParser) -> None:
+    """fly's position sharing, logs, control channel, safety and mission overrides."""
     f.add_argument(
         "--swarm-listen",
         metavar="URL",
@@ -216,7 +222,6 @@ def _add_fly(sub: _Commands) -> None:
     )
     _add_safety(f)
     _add_set(f)
-    f.set_defaults(func=_cmd_fly)
 
 
 def _add_demo(sub: _Commands) -> None:
