@@ -262,6 +262,13 @@ def _add_swarm(sub: _Commands) -> None:
         help="fly these autopilots (pymavlink URLs, one per UAV) instead of the simulator; "
         "each episode is a sortie the operator starts with Enter",
     )
+    s.add_argument(
+        "--gas",
+        choices=("mavlink", "virtual"),
+        default="mavlink",
+        help="the companions' gas: the vehicle's payload messages, or a virtual sensor on the "
+        "mission's plume (for SITLs and vehicles without a gas sensor)",
+    )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", type=Path, required=True, help="run folder (resumed when there)")
     s.add_argument("--page-port", type=int, default=0, help="ground-station page port (0: any)")
@@ -291,6 +298,7 @@ def _cmd_swarm(args: argparse.Namespace) -> int:
         speedup=args.speedup if not args.vehicle else 1.0,
         flavour=args.flavour,
         vehicles=list(args.vehicle),
+        gas=args.gas,
         seed=args.seed,
         overrides=parse_overrides(args.set),
         no_safety=args.no_safety,

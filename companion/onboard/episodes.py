@@ -112,7 +112,28 @@ def fly_episodes(
             }
         )
         emit({"event": "model", "version": None if learner is None else learner.global_version})
+    if flown:
+        _land_if_flying(link, emit)
     return {**last, "end_reason": "episodes_done", "episodes_flown": flown}
+
+
+def _land_if_flying(link: VehicleLink, emit: Callable[[dict[str, Any]], None]) -> None:
+    """Told to stop between episodes, with the vehicle still holding where the last one
+    ended: land it before the program ends."""
+    from companion.onboard.link import MAV, LinkError
+
+    tel = link.telemetry()
+    if not tel.armed or tel.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND:
+        return
+    try:
+        link.land()
+        emit({"event": "end_action", "action": "land"})
+        tel = link.wait_until(
+            "landing", lambda t: t.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND, 120.0
+        )
+        emit({"event": "landed", "position": None if tel.pos_enu is None else tel.pos_enu.tolist()})
+    except LinkError as err:
+        emit({"event": "intervention", "reason": "end_action_failed", "detail": str(err)})
 
 
 def _acked(background: BackgroundClient | None) -> int:

@@ -142,8 +142,15 @@ def companion(run: SwarmRun, i: int, url: str) -> Child:
         "--end", "hold" if not run.opts.vehicles else "land",
         "--control", "stdio",
     ]  # fmt: skip
-    if not run.opts.vehicles:
-        argv += ["--gas", "mavlink"]
+    argv += ["--gas", run.opts.gas]
+    if run.opts.vehicles and run.n > 1:
+        # Real autopilots know nothing of each other: the companions share their positions
+        # (ADSB_VEHICLE over UDP, companion.onboard.swarm_link) for the separation rule.
+        base = run.swarm_port_base
+        argv += ["--swarm-listen", f"udpin:127.0.0.1:{base + i}"]
+        for j in range(run.n):
+            if j != i:
+                argv += ["--swarm-peer", f"udpout:127.0.0.1:{base + j}"]
     if run.opts.learn:
         argv += ["--learn", "--checkpoint", str(run.out / "checkpoints" / f"uav{uav}.safetensors")]
         argv += ["--fedserver", run.server.url, "--client-id", f"uav{uav}"]

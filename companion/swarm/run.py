@@ -91,6 +91,8 @@ class SwarmOptions:
     vehicles: list[str] = field(default_factory=list)
     """Real or SITL autopilots (pymavlink URLs); empty: the bundled simulator."""
     link: str = "pymavlink"
+    gas: str = "mavlink"
+    """The companions' gas source: ``mavlink`` (the payload) or ``virtual``."""
     seed: int = 0
     overrides: dict[str, Any] = field(default_factory=dict)
     no_safety: bool = False
@@ -125,6 +127,7 @@ class SwarmRun:
         self.server: Any = None  # fedserver.local.LocalServer
         self.server_restarts = 0
         self.server_port: int | None = None
+        self.swarm_port_base = 0
         self._gcs: Any = None
         self._page: Any = None
         self._t0 = time.monotonic()
@@ -198,7 +201,10 @@ class SwarmRun:
             self._gcs = children.GroundLink(self.sim_ports.udp_server(0), self.mission)
             urls = [f"tcp:127.0.0.1:{self.sim_ports.tcp(i)}" for i in range(self.n)]
         else:
+            from sim_vehicle.ports import free_base
+
             urls = list(self.opts.vehicles)
+            self.swarm_port_base = free_base(1, self.n)
         self.companions = [children.companion(self, i, url) for i, url in enumerate(urls)]
         for child in self.companions:
             child.start()

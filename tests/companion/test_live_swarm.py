@@ -172,7 +172,15 @@ def test_a_live_swarm_flies_learns_federates_and_shows_itself(tmp_path: Path) ->
     assert sum(ledger_uploads(out).values()) == summary["server"]["accepted"]
 
 
-def test_a_companion_and_the_server_killed_mid_run_lose_nothing(tmp_path: Path) -> None:
+def events(log: Path, kind: str) -> list[dict[str, object]]:
+    return [
+        json.loads(line)
+        for line in log.read_text().splitlines()
+        if line.startswith("{") and f'"event": "{kind}"' in line
+    ]
+
+
+def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = swarm(out, "--episodes", "4", "--no-page")
     err = Stderr(proc)
@@ -183,12 +191,23 @@ def test_a_companion_and_the_server_killed_mid_run_lose_nothing(tmp_path: Path) 
         wait_rows(out, 4, proc)
         (server,) = pids_with("fedserver", "serve", str(out / "fed"))
         os.kill(server, signal.SIGKILL)
-        assert proc.wait(300) == 0, "\n".join(err.lines[-30:])
+        wait_rows(out, 6, proc)
+        deadline = time.monotonic() + 60.0
+        while len(events(out / "logs" / "uav2.log", "in_control")) < 4:  # episode 3 flies
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        assert proc.wait(120) == 130, "\n".join(err.lines[-30:])
     finally:
         if proc.poll() is None:
             proc.kill()
-    table = check_results(out, 4)
+    assert pids_with(str(out)) == []  # every process of the run has ended
+    for log in (out / "logs").glob("uav*.log"):  # and each landed its vehicle first
+        assert events(log, "end_action")[-1]["action"] == "land", log.name
+        assert len(events(log, "landed")) == 1, log.name
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and summary["episodes_done"] == 3
+    table = check_results(out, 3)  # the interrupted episode is not in
     assert summary["companion_restarts"] >= 1 and summary["server_restarts"] >= 1
     # Killed mid-episode, its row of that episode is flagged; killed between episodes, it
     # is restarted before the next: either way only uav1's rows can be.
@@ -199,7 +218,7 @@ def test_a_companion_and_the_server_killed_mid_run_lose_nothing(tmp_path: Path) 
     assert acked["uav1"] >= 1 and acked["uav2"] >= 1
     for client, count in acked.items():
         assert ledger[client] >= count, (client, ledger, acked)
-    # Run again with one more episode: it resumes after the last whole one.
-    proc = swarm(out, "--episodes", "5", "--no-page")
+    # The same command again resumes after the last whole episode and ends the run.
+    proc = swarm(out, "--episodes", "4", "--no-page")
     assert proc.wait(240) == 0, proc.stderr.read() if proc.stderr else ""
-    check_results(out, 5)
+    check_results(out, 4)
