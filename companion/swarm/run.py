@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from companion.offline.train import CSV_FIELDS as TRAIN_FIELDS
 from companion.swarm.procs import Child
 from companion.swarm.state import SwarmState
 from companion.swarm.status import SwarmStatus
@@ -52,26 +53,7 @@ from missions import NO_SAFETY, Mission, load_mission
 
 log = logging.getLogger("companion.swarm")
 
-CSV_FIELDS = (
-    "episode",
-    "agent",
-    "score",
-    "score_avg100",
-    "reached",
-    "steps_to_source",
-    "success",
-    "collisions",
-    "bytes_sent",
-    "bytes_received",
-    "env_steps",
-    "final_east",
-    "final_north",
-    "final_up",
-    "source_east",
-    "source_north",
-    "source_up",
-    "restarted",
-)
+CSV_FIELDS = (*TRAIN_FIELDS, "restarted")
 """``companion train``'s columns (``companion.offline.train.CSV_FIELDS``), and ``restarted``:
 the UAV's companion died during the episode and was restarted."""
 
