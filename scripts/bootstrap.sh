@@ -19,4 +19,4 @@ fi
 # cannot download here). Debian's package; needs root, as CI runs this script.
 command -v chromium >/dev/null || {
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
-}
+} || echo "bootstrap: Debian's chromium could not be installed; the page tests will skip" >&2
