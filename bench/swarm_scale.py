@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--mission", default="quick")
     p.add_argument("--episodes", type=int, default=1, help="episodes per rung")
-    p.add_argument("--uavs", type=int, nargs="+", default=[2, 4, 6, 8, 10, 12])
+    p.add_argument("--uavs", type=int, nargs="+", default=[2, 4, 8, 12, 16, 20, 24, 32])
     p.add_argument("--speedups", type=float, nargs="+", default=[1, 2, 5, 10, 20, 40])
     p.add_argument("--timeout", type=float, default=600.0, help="wall seconds per rung")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
