@@ -125,6 +125,10 @@ class SwarmRun:
         if self.opts.vehicles:
             overrides["swarm.n_uavs"] = len(self.opts.vehicles)
         mission = load_mission(self.opts.mission, overrides)
+        if self.opts.model is not None:  # the checkpoint's state kind and network shape
+            from companion.core.step import load_policy
+
+            _, mission = load_policy(self.opts.model, mission)
         path = self.out / "mission.yaml"
         text = yaml.safe_dump(mission.model_dump(mode="json"), sort_keys=False)
         if path.exists() and path.read_text() != text:

@@ -1,6 +1,7 @@
 """``companion swarm --vehicle URL``: the swarm run attached to real autopilots instead of
-the simulator: two cold ArduCopter SITLs, learning and federating through the run's own
-fedserver, one sortie (the run asks the operator before any further one)."""
+the simulator: two cold ArduCopter SITLs, learning (from a trained checkpoint) and
+federating through the run's own fedserver, one sortie (the run asks the operator before
+any further one)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import pymap3d
 import pytest
-from sitlhelpers import COMPANION, ORIGIN, SOURCE_SET, ArduSitl, track_enu
+from sitlhelpers import CHECKPOINT, COMPANION, ORIGIN, SOURCE_SET, ArduSitl, track_enu
 
 HOMES_EN = ((-6.0, 4.0), (4.0, 10.0))
 
@@ -29,7 +30,7 @@ def test_a_swarm_run_flies_two_real_autopilots_and_federates(
     out = tmp_path / "run"
     argv = [COMPANION, "swarm", "--mission", "quick", "--episodes", "1", "--gas", "virtual",
             "--out", str(out), "--no-page", "--no-progress", "--set", SOURCE_SET,
-            "--set", "learning.horizon=8"]  # fmt: skip
+            "--model", str(CHECKPOINT), "--set", "learning.horizon=8"]  # fmt: skip
     for sitl in started:
         argv += ["--vehicle", sitl.url(0)]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=400)
