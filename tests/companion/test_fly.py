@@ -178,7 +178,8 @@ def leave_flights(flavour: str, directions: list[np.ndarray], seed: int) -> list
 
 
 @pytest.mark.parametrize(
-    "flavour", [pytest.param("px4", marks=pytest.mark.slow), "ardupilot"]  # px4: 23 s
+    "flavour",
+    [pytest.param("px4", marks=pytest.mark.slow), "ardupilot"],  # px4: 23 s
 )
 def test_the_geofence_is_never_crossed_by_a_policy_that_tries_to_leave(flavour: str) -> None:
     directions = [np.array(v, float) for v in ((1, 0, 1), (-1, -1, 0), (0, 1, -1))]
