@@ -177,10 +177,9 @@ def leave_flights(flavour: str, directions: list[np.ndarray], seed: int) -> list
     return crossings
 
 
-@pytest.mark.parametrize(
-    "flavour",
-    [pytest.param("px4", marks=pytest.mark.slow), "ardupilot"],  # px4: 23 s
-)
+@pytest.mark.slow  # 12 s and 23 s; by default the fence is held by the MAVSDK leaving flight,
+# the autopilot-fence kill tests and the pure geofence tests
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_the_geofence_is_never_crossed_by_a_policy_that_tries_to_leave(flavour: str) -> None:
     directions = [np.array(v, float) for v in ((1, 0, 1), (-1, -1, 0), (0, 1, -1))]
     assert leave_flights(flavour, directions, seed=20) == [0.0] * 3

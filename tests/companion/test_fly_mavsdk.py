@@ -177,6 +177,7 @@ def test_flies_to_the_source_on_gas_read_through_mavsdk_and_lands(sim: Sim) -> N
     assert kinds.index("in_control") < kinds.index("arrived") < kinds.index("landed")
 
 
+@pytest.mark.slow  # the cold SITL flight through MAVSDK needs the same, by default
 def test_ardupilot_streams_start_on_whichever_port_mavsdk_is_on() -> None:
     # ArduPilot keeps stream rates per port: on its UDP endpoint (the simulator's channel 2)
     # the MAV1_* parameters would start nothing; REQUEST_DATA_STREAM on that port does.

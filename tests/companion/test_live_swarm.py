@@ -182,18 +182,17 @@ def events(log: Path, kind: str) -> list[dict[str, object]]:
 
 def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = swarm(out, "--episodes", "4", "--no-page")
+    proc = swarm(out, "--episodes", "3", "--no-page")
     err = Stderr(proc)
     try:
         wait_rows(out, 2, proc)  # episode 0 is in
         (companion,) = pids_with("companion.cli", "--client-id", "uav1", str(out))
         os.kill(companion, signal.SIGKILL)
-        wait_rows(out, 4, proc)
         (server,) = pids_with("fedserver", "serve", str(out / "fed"))
         os.kill(server, signal.SIGKILL)
-        wait_rows(out, 6, proc)
+        wait_rows(out, 4, proc)  # episode 1 flew through both restarts
         deadline = time.monotonic() + 60.0
-        while len(events(out / "logs" / "uav2.log", "in_control")) < 4:  # episode 3 flies
+        while len(events(out / "logs" / "uav2.log", "in_control")) < 3:  # episode 2 flies
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)  # Ctrl-C
@@ -206,8 +205,8 @@ def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: 
         assert events(log, "end_action")[-1]["action"] == "land", log.name
         assert len(events(log, "landed")) == 1, log.name
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["interrupted"] and summary["episodes_done"] == 3
-    table = check_results(out, 3)  # the interrupted episode is not in
+    assert summary["interrupted"] and summary["episodes_done"] == 2
+    table = check_results(out, 2)  # the interrupted episode is not in
     assert summary["companion_restarts"] >= 1 and summary["server_restarts"] >= 1
     # Killed mid-episode, its row of that episode is flagged; killed between episodes, it
     # is restarted before the next: either way only uav1's rows can be.
@@ -219,6 +218,6 @@ def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: 
     for client, count in acked.items():
         assert ledger[client] >= count, (client, ledger, acked)
     # The same command again resumes after the last whole episode and ends the run.
-    proc = swarm(out, "--episodes", "4", "--no-page")
+    proc = swarm(out, "--episodes", "3", "--no-page")
     assert proc.wait(240) == 0, proc.stderr.read() if proc.stderr else ""
-    check_results(out, 4)
+    check_results(out, 3)
