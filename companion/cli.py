@@ -306,7 +306,11 @@ def _cmd_swarm(args: argparse.Namespace) -> int:
         page_port=args.page_port,
         progress=not args.no_progress,
     )
-    return run_swarm(opts)
+    try:
+        return run_swarm(opts)
+    except RuntimeError as err:  # a process of the run would not start: one line, exit 1
+        print(f"companion: error: swarm: {err}".splitlines()[0], file=sys.stderr)
+        return 1
 
 
 def _add_safety(p: argparse.ArgumentParser) -> None:

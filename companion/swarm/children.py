@@ -114,7 +114,7 @@ def _wait_listening(child: Child, ports: list[int], timeout: float = 30.0) -> No
     while time.monotonic() < deadline:
         if not child.alive():
             tail = child.log_path.read_text(errors="replace")[-1500:]
-            raise RuntimeError(f"sim-vehicle did not start:\n{tail}")
+            raise RuntimeError(f"sim-vehicle did not start (log: {child.log_path}):\n{tail}")
         listening = set()
         for table in ("/proc/net/tcp", "/proc/net/tcp6"):
             try:

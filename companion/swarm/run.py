@@ -249,8 +249,9 @@ class SwarmRun:
             self.state.new_episode(episode, truth)
         else:
             self.state.new_episode(episode, None)
-            if episode > 0 or self.state.resumed:
-                input(f"episode {episode + 1}: press Enter when every vehicle is ready ")
+            if (episode > 0 or self.state.resumed) and not self._operator_ready(episode):
+                self.stop_requested.set()
+                return
         for child in self.companions:
             self._ensure_alive(child)
             child.send({"episode": episode})
@@ -270,6 +271,15 @@ class SwarmRun:
         rows = self.state.finish_episode()
         self._append_rows(rows)
         self.state.save_tracks(self.out / "tracks" / f"episode_{episode:04d}.json")
+
+    def _operator_ready(self, episode: int) -> bool:
+        """With real vehicles the operator starts each later sortie; False: no operator
+        (stdin closed), which ends the run as Ctrl-C would."""
+        try:
+            input(f"episode {episode + 1}: press Enter when every vehicle is ready ")
+        except EOFError:
+            return False
+        return True
 
     def _ensure_alive(self, child: Child) -> None:
         if not child.alive():
