@@ -258,8 +258,6 @@ class SwarmState:
             uav.score = float(record["score"])
         uav.mode = record.get("mode", uav.mode)
         uav.steps += 1
-        if record.get("global_version") is not None:
-            uav.model_version = int(record["global_version"])
 
     # -- the server ----------------------------------------------------------------------
 
