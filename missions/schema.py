@@ -319,6 +319,14 @@ class Episode(_Section):
     arrival_concentration: PositiveFloat | Literal["auto"] = "auto"
     """On-board arrival test: mean sensed concentration at or above this declares arrival;
     auto = the plume model's highest concentration at 0.9 th_succ from the source."""
+    peer_arrival_fraction: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
+    """The swarm's arrival test: a UAV within ``peer_arrival_radius`` of where a peer
+    declared arrival (its shared detection at the arrival level) declares arrival at this
+    fraction of the arrival level; 0 (the default) turns it off. The first UAV to arrive holds in the
+    small volume where the concentration test fires, and the separation rule keeps the
+    next ones out of it (docs/perception.md)."""
+    peer_arrival_radius: PositiveFloat = 4.0
+    """Metres from a peer's arrival within which the swarm's arrival test applies."""
     end_on_collision: bool = True
     """A UAV that collides is out for the rest of the episode (crashed)."""
 
@@ -326,10 +334,11 @@ class Episode(_Section):
 class Learning(_Section):
     """PPO settings; defaults are the paper's Table 3."""
 
-    state: Literal["paper", "extended", "search"] = "paper"
+    state: Literal["paper", "extended", "search", "belief"] = "paper"
     """paper: Algorithm 1 (n_sensors + 4 values); extended: + proximity of the nearest
     object and a gas-level feature; search: extended + the wind, a memory of detections
-    and the swarm's shared detections (docs/perception.md)."""
+    and the swarm's shared detections; belief: search + a summary of the UAV's belief over
+    where the source is, infotaxis's (docs/perception.md)."""
     reward: Literal["paper", "progress"] = "paper"
     """paper: Algorithm 2 (alignment with the sensed gradient); progress: the true distance
     gained towards the source per step, over speed x decision_period (simulation only;

@@ -1,12 +1,9 @@
 """Infotaxis (Vergassola, Villermaux and Shraiman, Nature 445, 2007), batch-first.
 
-Each UAV keeps a belief over where the source is, on a grid of cells over the area (the
-source's east and north), uniform at the start. After every reading it multiplies in the
-likelihood of what it read under each candidate source, from the mission's own plume model
-(``swarm_common.plume.make_plume``: the candidate source, the UAV's smoothed wind estimate
-as the plume's wind, the mission's strength) and the sensor's noise. Then it takes the move
-whose next reading is expected to lower the belief's entropy most, counting the chance of
-finding the source at the next position (the infotaxis criterion):
+Each UAV keeps a belief over where the source is (:mod:`companion.core.belief`: a grid
+over the area, Bayes' rule with the mission's plume model after every reading). Then it
+takes the move whose next reading is expected to lower the belief's entropy most, counting
+the chance of finding the source at the next position (the infotaxis criterion):
 
     dS(move) = P_found (-S) + (1 - P_found) (sum_o P(o) S(belief | o, not found) - S)
 
@@ -20,17 +17,7 @@ in the spirit of Loisy and Eloy's space-aware infotaxis (Proc. R. Soc. A 478, 20
 the belief is broad, 2^S dominates and the search is infotaxis's; once it is sharp, the
 distance leads the UAV in.
 
-A reading is one of a few ordered levels (outcomes o), so that "detection / no detection"
-is the coarsest case: below the detection level, then levels spaced geometrically up to
-the arrival level. Their probabilities: for the time-averaged models (isotropic,
-gaussian), the mean of the k readings is Gaussian about the model's concentration c, with
-the sensor noise's std / sqrt(k) and a model error ``model_error`` * c; for the
-intermittent model, the k sensors' hits are Poisson with mean k c hit_rate sample_time.
-A small share ``outlier`` of every outcome's probability is spread evenly, so that the
-unmodelled (terrain under the source, gusts) never rules a cell out for good.
-
-The source's height is not known to a UAV (the terrain under it is not): the likelihood
-assumes the source at the UAV's own altitude, which the altitude hold keeps at the
+The likelihood assumes the source at the UAV's own altitude, which the altitude hold keeps at the
 mission's source height above the ground (:class:`~companion.core.search_policies.
 AltitudeHold`). With ``shared`` the swarm keeps one belief, updated with every UAV's
 reading (each still chooses its own move). The last metres are the shared final approach.
@@ -38,13 +25,14 @@ reading (each still chooses its own move). The last metres are the shared final 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.special import ndtr, pdtr, xlogy
+from scipy.special import xlogy
 
 from companion.core.actions import DIRECTIONS
+from companion.core.belief import BeliefSettings, SourceBelief
 from companion.core.search_policies import (
     AltitudeHold,
     SearchArena,
@@ -54,26 +42,17 @@ from companion.core.search_policies import (
     unit_moves,
 )
 from missions import Mission
-from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, Plume, make_plume
+from swarm_common.plume import Plume
 
 __all__ = ["Infotaxis", "InfotaxisSettings"]
 
 
 @dataclass(frozen=True)
 class InfotaxisSettings:
-    """The belief's grid and the likelihood's allowances (docs/baselines.md)."""
+    """Infotaxis's belief, approach and criterion (docs/baselines.md)."""
 
-    cells: int = 50
-    """Cells along the area's longer side (50: 2 m cells in a 100 m box)."""
-    levels: int = 8
-    """Reading levels from the detection level to the arrival level (outcomes: levels + 1)."""
-    model_error: float = 0.3
-    """Relative standard deviation of the plume model's concentration (time-averaged)."""
-    outlier: float = 0.02
-    """Share of each outcome's probability spread evenly over all outcomes."""
-    not_found: float = 0.5
-    """Factor on the cells within the arrival radius of a UAV that was not stopped there
-    (soft: the source may lie above or below it)."""
+    belief: BeliefSettings = field(default_factory=BeliefSettings)
+    """The belief's grid and likelihood (50 cells along the longer side: 2 m cells)."""
     near_fraction: float = 0.2
     """Share of the arrival level from which the final approach takes over."""
     sure_z: float = 2.0
@@ -103,74 +82,41 @@ class Infotaxis:
         self.settings = s = InfotaxisSettings() if settings is None else settings
         self.shared = shared
         self._rng = np.random.default_rng(seed)
-        (e0, e1), (n0, n1) = mission.area.bounds
-        size = max(e1 - e0, n1 - n0) / s.cells
-        self.cell_size = size
-        east = np.arange(e0 + size / 2, e1, size)
-        north = np.arange(n0 + size / 2, n1, size)
-        grid_e, grid_n = np.meshgrid(east, north, indexing="ij")
-        self.cells = np.column_stack([grid_e.ravel(), grid_n.ravel()])
+        self.grid = SourceBelief(
+            arena,
+            mission,
+            s.belief,
+        )
+        """The belief and its likelihood (companion.core.belief)."""
+        self.cells = self.grid.cells
         """(G, 2) east, north of every candidate source cell, metres."""
-        self.found_radius = ARRIVAL_RADIUS_FRACTION * mission.episode.success_threshold
-        source = mission.world.sources[0]
-        self._plume = make_plume(mission.world.plume, np.zeros((1, 3)), [source.strength])
-        self._levels = self._level_edges()
+        self.cell_size = self.grid.cell_size
+        self.found_radius = self.grid.found_radius
+        self._plume = self.grid.plume
         self.wind = WindTracker(arena.prior_wind, s.wind_tau_s)
         self.altitude = AltitudeHold(arena.altitude_offset)
         self.approach = SourceApproach(arena, s.near_fraction, s.sure_z, s.listen_steps)
         self._moves = unit_moves()
         self.reset(0)
 
-    def _level_edges(self) -> np.ndarray:
-        """The outcomes' lower edges above the first: mean readings (time-averaged models)
-        or hit counts of all k sensors together (intermittent model)."""
-        arena = self.arena
-        edges = np.geomspace(
-            arena.detection_level,
-            max(arena.arrival_concentration, arena.detection_level * 2),
-            self.settings.levels,
-        )
-        if arena.hit_quantum == 0.0:
-            return edges
-        hits = np.ceil(edges * arena.cfg.n_sensors / arena.hit_quantum - 1e-9)
-        return np.unique(np.maximum(hits, 1.0))
-
     def reset(self, n: int) -> None:
-        g = self.cells.shape[0]
-        self.belief = np.full((1 if self.shared else n, g), 1.0 / g)
-        """(n or 1, G) the probability of the source in each cell."""
+        self.grid.reset(1 if self.shared else n)
         self.wind.reset(n)
         self.altitude.reset(n)
         self.approach.reset(n)
 
+    @property
+    def belief(self) -> np.ndarray:
+        """(n or 1, G) the probability of the source in each cell."""
+        return self.grid.probability
+
     def outcome(self, gas: np.ndarray) -> np.ndarray:
         """(n,) the outcome index of each UAV's readings (0: below the detection level)."""
-        mean = np.asarray(gas, dtype=np.float64).mean(axis=1)
-        if self.arena.hit_quantum == 0.0:
-            return np.searchsorted(self._levels, mean, side="right")
-        hits = np.rint(np.maximum(mean, 0.0) * self.arena.cfg.n_sensors / self.arena.hit_quantum)
-        return np.searchsorted(self._levels, hits, side="right")
+        return self.grid.outcome(gas)
 
     def likelihood(self, plume: Plume, offsets: np.ndarray) -> np.ndarray:
-        """(..., O) the probability of each outcome at (..., 2) horizontal offsets of a UAV
-        from the candidate sources (the source at the UAV's altitude)."""
-        s, arena = self.settings, self.arena
-        flat = offsets.reshape(-1, 2)
-        points = np.column_stack([flat, np.zeros(flat.shape[0])])
-        c = plume.concentration(points)
-        if arena.hit_quantum == 0.0:
-            k = arena.cfg.n_sensors
-            std = np.sqrt(arena.noise_std**2 / k + (s.model_error * c) ** 2)
-            std = np.maximum(std, 1e-12 * max(arena.detection_level, 1e-300))
-            below = ndtr((self._levels[None, :] - c[:, None]) / std[:, None])
-        else:
-            expected = c * arena.cfg.n_sensors / arena.hit_quantum
-            below = pdtr(self._levels[None, :] - 1.0, expected[:, None])
-        cdf = np.column_stack([np.zeros(c.size), below, np.ones(c.size)])
-        probs = np.clip(np.diff(cdf, axis=1), 0.0, 1.0)
-        outcomes = probs.shape[1]
-        probs = (1.0 - s.outlier) * probs + s.outlier / outcomes
-        return probs.reshape(*offsets.shape[:-1], outcomes)
+        """(..., O) the probability of each outcome at (..., 2) offsets from the sources."""
+        return self.grid.likelihood(plume, offsets)
 
     def act(self, obs: SearchInputs) -> np.ndarray:
         arena = self.arena
@@ -180,11 +126,12 @@ class Infotaxis:
         live = np.asarray(obs.live, dtype=bool)
         outcomes = self.outcome(obs.gas)
         plumes = {
-            int(i): self._plume.with_wind(self._usable(winds[i])) for i in np.flatnonzero(live)
+            int(i): self._plume.with_wind(self.grid.usable_wind(winds[i]))
+            for i in np.flatnonzero(live)
         }
         # Every reading first (a shared belief hears the whole swarm), then every move.
         for i, plume in plumes.items():
-            self._update(self._row(i), plume, pos[i, :2], int(outcomes[i]))
+            self.grid.update(self._row(i), plume, pos[i, :2], int(outcomes[i]))
         heading = np.zeros((obs.n, 2))
         for i, plume in plumes.items():
             heading[i] = DIRECTIONS[self._choose(self._row(i), plume, pos[i, :2]), :2]
@@ -213,27 +160,10 @@ class Infotaxis:
     def mass_within(self, uav: int, centre: np.ndarray, radius: float) -> float:
         """UAV ``uav``'s belief (the swarm's, shared) of the source within ``radius``
         metres of (2,) or (3,) ``centre``."""
-        near = np.linalg.norm(self.cells - np.asarray(centre)[None, :2], axis=1) <= radius
-        return float(self.belief[self._row(uav)][near].sum())
+        return self.grid.mass_within(self._row(uav), centre, radius)
 
     def _row(self, i: int) -> int:
         return 0 if self.shared else i
-
-    def _usable(self, wind: np.ndarray) -> np.ndarray:
-        """The wind as the plume's: the mission's where the estimate is too weak to carry
-        a Gaussian plume (a tenth of the mission's speed)."""
-        prior = self.arena.prior_wind
-        return wind if np.hypot(*wind) >= 0.1 * np.hypot(*prior) else prior
-
-    def _update(self, row: int, plume: Plume, here: np.ndarray, outcome: int) -> None:
-        """Bayes' rule on one belief with one UAV's reading at ``here`` (2,)."""
-        s = self.settings
-        belief = self.belief[row]
-        belief = belief * self.likelihood(plume, here[None, :] - self.cells)[:, outcome]
-        near = np.linalg.norm(self.cells - here[None, :], axis=1) <= self.found_radius
-        belief = np.where(near, belief * s.not_found, belief)
-        total = belief.sum()
-        self.belief[row] = belief / total if total > 0 else 1.0 / belief.size
 
     def _choose(self, row: int, plume: Plume, here: np.ndarray) -> int:
         """The move (an action index) of least expected entropy after its next reading."""

@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "N_BELIEF_FEATURES",
     "N_SEARCH_FEATURES",
     "WIND_SCALE",
     "SearchMemory",
@@ -38,6 +39,8 @@ __all__ = [
 ]
 
 N_SEARCH_FEATURES = 13
+N_BELIEF_FEATURES = 7
+"""The belief state's summary of the source belief (companion.core.belief), after these."""
 WIND_SCALE = 5.0
 """m/s; the wind speed feature is speed / WIND_SCALE, held at 1."""
 _GAS_LEVEL_DECADES = 3.0

@@ -29,9 +29,9 @@ from typing import Literal, Protocol
 import numpy as np
 
 from companion.core.actions import DIRECTIONS, STAY
-from companion.core.memory import N_SEARCH_FEATURES, level
+from companion.core.memory import N_BELIEF_FEATURES, N_SEARCH_FEATURES, level
 
-StateKind = Literal["paper", "extended", "search"]
+StateKind = Literal["paper", "extended", "search", "belief"]
 
 
 class RawReadings(Protocol):
@@ -71,6 +71,10 @@ class PerceptionConfig:
     reward_clip: float = 0.1
     collision_reward: float = -2.0
     arrival_reward: float = 1.0
+    peer_arrival_fraction: float = 0.0
+    """The swarm's arrival test (``episode.peer_arrival_fraction``; 0: off)."""
+    peer_arrival_radius: float = 4.0
+    """Metres from a peer's arrival within which it applies."""
     slope: np.ndarray = field(init=False, repr=False, compare=False)
     """(3, k) least-squares slope operator over the centred offsets (derived)."""
 
@@ -91,10 +95,16 @@ class PerceptionConfig:
 
     @property
     def state_size(self) -> int:
-        """n_sensor + 4 for the paper's state (16 with 12 sensors), + 2 for extended, and
-        + 2 + 13 for search (companion.core.memory)."""
-        extra = {"paper": 0, "extended": 2, "search": 2 + N_SEARCH_FEATURES}[self.state]
-        return self.n_sensors + 4 + extra
+        """n_sensor + 4 for the paper's state (16 with 12 sensors), + 2 for extended,
+        + 2 + 13 for search and + 2 + 13 + 7 for belief (companion.core.memory)."""
+        return self.n_sensors + 4 + {"paper": 0, "extended": 2}.get(self.state, 2) + self.n_memory
+
+    @property
+    def n_memory(self) -> int:
+        """Memory features after the extended state's: 13 for search, 13 + 7 for belief."""
+        return {"search": N_SEARCH_FEATURES, "belief": N_SEARCH_FEATURES + N_BELIEF_FEATURES}.get(
+            self.state, 0
+        )
 
 
 def gas_state(gas: np.ndarray) -> np.ndarray:
@@ -121,22 +131,23 @@ def object_state(clearance: np.ndarray, offset: np.ndarray, uav_radius: float) -
 def build_state(
     readings: RawReadings, cfg: PerceptionConfig, search: np.ndarray | None = None
 ) -> np.ndarray:
-    """The policy's input (n, cfg.state_size) as float32; the search state appends
-    ``search``, the (n, 13) features of companion.core.memory.search_features."""
+    """The policy's input (n, cfg.state_size) as float32; the search and belief states
+    append ``search``, the (n, cfg.n_memory) features of companion.core.memory's
+    search_features (and companion.core.belief's belief_features after them)."""
     parts = [
         gas_state(readings.gas),
         object_state(readings.nearest_clearance, readings.nearest_offset, cfg.uav_radius),
     ]
-    if cfg.state in ("extended", "search"):
+    if cfg.state != "paper":
         clearance = np.asarray(readings.nearest_clearance, dtype=np.float64)
         proximity = np.clip(1.0 - clearance / cfg.ranging_range, 0.0, 1.0)
         parts.append(proximity[:, None])
         parts.append(gas_level(readings.gas, cfg.arrival_concentration)[:, None])
-    if cfg.state == "search":
-        if search is None or np.shape(search) != (parts[0].shape[0], N_SEARCH_FEATURES):
+    if cfg.n_memory:
+        if search is None or np.shape(search) != (parts[0].shape[0], cfg.n_memory):
             got = None if search is None else np.shape(search)
             raise ValueError(
-                f"build_state: the search state needs (n, {N_SEARCH_FEATURES}) memory "
+                f"build_state: the {cfg.state} state needs (n, {cfg.n_memory}) memory "
                 f"features, got {got}"
             )
         parts.append(np.asarray(search, dtype=np.float64))
@@ -208,3 +219,29 @@ def progress_reward(
 def onboard_arrived(gas: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
     """On-board arrival test from the readings alone: mean reading >= arrival level (n,)."""
     return np.asarray(gas, dtype=np.float64).mean(axis=1) >= cfg.arrival_concentration
+
+
+def peer_arrived(
+    gas: np.ndarray,
+    positions: np.ndarray,
+    peer_points: np.ndarray,
+    cfg: PerceptionConfig,
+    owners: np.ndarray | None = None,
+) -> np.ndarray:
+    """The swarm's arrival test (n,): a mean reading of at least ``peer_arrival_fraction``
+    of the arrival level within ``peer_arrival_radius`` of a point where a peer declared
+    arrival. ``positions`` (n, 3); ``peer_points`` (m, 3) where peers read the arrival
+    level; ``owners`` (m,): the UAV index of each point, never its own (default: all are
+    other UAVs')."""
+    n = np.asarray(gas).shape[0]
+    points = np.asarray(peer_points, dtype=np.float64).reshape(-1, 3)
+    if cfg.peer_arrival_fraction <= 0.0 or points.shape[0] == 0:
+        return np.zeros(n, dtype=bool)
+    pos = np.asarray(positions, dtype=np.float64).reshape(n, 3)
+    near = np.linalg.norm(pos[:, None, :] - points[None, :, :], axis=2) <= cfg.peer_arrival_radius
+    if owners is not None:
+        near &= np.asarray(owners)[None, :] != np.arange(n)[:, None]
+    mean = np.asarray(gas, dtype=np.float64).mean(axis=1)
+    strong = mean >= cfg.peer_arrival_fraction * cfg.arrival_concentration
+    result: np.ndarray = near.any(axis=1) & strong
+    return result

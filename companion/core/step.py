@@ -59,6 +59,8 @@ def perception_config(
         reward_clip=mission.learning.reward_clip,
         collision_reward=mission.learning.collision_reward,
         arrival_reward=mission.learning.arrival_reward,
+        peer_arrival_fraction=mission.episode.peer_arrival_fraction,
+        peer_arrival_radius=mission.episode.peer_arrival_radius,
     )
 
 

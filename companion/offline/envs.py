@@ -60,7 +60,7 @@ def _observation_space(mission: Mission) -> spaces.Box[np.float32]:
     # state_size does not depend on the arrival concentration; any placeholder will do.
     cfg = perception_config(mission, arrival_concentration=1.0)
     low = np.full(cfg.state_size, -1.0, dtype=np.float32)
-    if cfg.state in ("extended", "search"):
+    if cfg.state != "paper":
         first = cfg.n_sensors + 4
         low[first : first + _EXTENDED_FEATURES] = 0.0
     return spaces.Box(low=low, high=np.ones_like(low), dtype=np.float32)

@@ -5,7 +5,8 @@ policy is outside: :meth:`Flight.step` takes the policy's actions for every UAV.
 
 Arrival decides when a UAV stops searching and holds: ``truth`` uses the simulator's true
 distance to the source (training, as the paper's reward does), ``onboard`` the on-board
-concentration test that a live flight can use (evaluation "as flown").
+concentration test that a live flight can use (evaluation "as flown"), with the swarm's
+arrival test beside it (``episode.peer_arrival_fraction``).
 """
 
 from __future__ import annotations
@@ -16,14 +17,17 @@ from typing import Literal
 import numpy as np
 
 from companion.core.actions import STAY, velocity_setpoints
+from companion.core.belief import TrackedBelief, tracked_belief
 from companion.core.memory import SearchMemory, search_features
 from companion.core.perception import (
     PerceptionConfig,
     build_state,
     onboard_arrived,
+    peer_arrived,
     progress_reward,
     reward,
 )
+from companion.core.search_policies import SearchInputs
 from companion.core.step import perception_config, safe_actions
 from missions import Mission
 from sim_vehicle import Readings, Swarm
@@ -83,6 +87,10 @@ class Flight:
         self.declared_true = np.zeros(n, dtype=bool)
         self.score = np.zeros(n, dtype=np.float64)
         self.memory = SearchMemory(n, self.cfg.detection_level)
+        self.belief: TrackedBelief | None = None
+        if self.cfg.state == "belief":
+            self.belief = tracked_belief(self.mission, self.cfg)
+            self.belief.reset(n)
         self._note_reached()
         self._declare()
         return self._state()
@@ -96,11 +104,14 @@ class Flight:
         """The state after the latest readings; the memory takes them in first."""
         r = self.readings
         self.memory.update(r.gas, r.positions, self.time_s, ~self.crashed)
-        if self.cfg.state != "search":
+        if not self.cfg.n_memory:
             return build_state(r, self.cfg)
         features = search_features(
             self.memory, r.positions, r.wind, self.time_s, self.cfg.arrival_concentration
         )
+        if self.belief is not None:
+            self.belief.update(SearchInputs(r.gas, r.positions, r.wind, self.time_s, self.live))
+            features = np.concatenate([features, self.belief.features(r.positions)], axis=1)
         return build_state(r, self.cfg, features)
 
     @property
@@ -177,10 +188,20 @@ class Flight:
         if self.arrival == "truth":
             test = self._within()
         else:
-            test = onboard_arrived(self.readings.gas, self.cfg)
+            test = onboard_arrived(self.readings.gas, self.cfg) | self._peer_arrived()
         newly = test & ~self.declared & ~self.crashed
         self.declared |= newly
         self.declared_true[newly] = self._within()[newly]
+
+    def _peer_arrived(self) -> np.ndarray:
+        """The swarm's arrival test, with the points each UAV shares (its strongest
+        detection, as GAS_HIT carries it in flight) where they reach the arrival level."""
+        mem = self.memory
+        at_level = np.isfinite(mem.best_time) & (mem.best_level >= self.cfg.arrival_concentration)
+        owners = np.flatnonzero(at_level)
+        return peer_arrived(
+            self.readings.gas, self.readings.positions, mem.best_position[owners], self.cfg, owners
+        )
 
     def success(self) -> np.ndarray:
         """(n,) UAVs within the success threshold of the source now and not crashed."""

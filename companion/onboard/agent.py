@@ -46,8 +46,9 @@ import numpy as np
 import torch
 
 from companion.core.actions import N_ACTIONS, velocity_setpoints
+from companion.core.belief import tracked_belief
 from companion.core.geofence import Geofence
-from companion.core.perception import build_state, onboard_arrived, reward
+from companion.core.perception import build_state, onboard_arrived, peer_arrived, reward
 from companion.core.safety import clear_column
 from companion.core.step import gradient_actions, intended_actions, perception_config, safe_actions
 from companion.onboard.autopilot_fence import install_autopilot_fence
@@ -173,9 +174,11 @@ class Agent:
         arrival = arrival_level(mission)
         self.cfg = perception_config(mission, arrival, live_detection_level(mission, arrival))
         self.search: LiveSearch | None = None
-        if self.cfg.state == "search":
+        if self.cfg.n_memory or (swarm is not None and self.cfg.peer_arrival_fraction):
+            # Also without a memory state: the shared detections feed the swarm's arrival.
             stale = mission.safety.stale_s
-            self.search = LiveSearch(self.cfg, swarm, link.vehicle_seconds_since, stale)
+            belief = tracked_belief(mission, self.cfg) if self.cfg.state == "belief" else None
+            self.search = LiveSearch(self.cfg, swarm, link.vehicle_seconds_since, stale, belief)
         self.baseline = None if baseline is None else LiveBaseline(baseline, mission, self.cfg)
         self.fence = Geofence.from_mission(mission, options.setpoint_rate_hz)
         self._gen = torch.Generator().manual_seed(seed)
@@ -192,6 +195,9 @@ class Agent:
         self._decision_lag_ms: list[float] = []
         self.landed = False
         self.arrived_position: list[float] | None = None
+        self.arrived_by: str | None = None
+        """How arrival was declared: "reading" (the concentration test) or "peer" (the
+        swarm's test, near a peer's arrival)."""
 
     # -- the public run ---------------------------------------------------------------
 
@@ -222,6 +228,7 @@ class Agent:
             "reached_source": reached_at is not None,
             "seconds_to_source": reached_at,
             "arrived_position_enu": self.arrived_position,
+            "arrived_by": self.arrived_by,
             "end_reason": end_reason,
             "landed": self.landed,
             "max_fence_excursion_m": round(self.max_excursion, 3),
@@ -562,10 +569,21 @@ class Agent:
         """The state (1, d) of the readings (the search state's memory takes them in, at
         ``tel``'s position and wind, ``t_s`` into the search), and the arrival test."""
         extra = None
+        arrived = bool(onboard_arrived(readings.gas, self.cfg)[0])
         if self.search is not None and tel is not None:
-            extra = self.search.features(readings.gas, tel, t_s)
+            features = self.search.features(readings.gas, tel, t_s)
+            extra = features if self.cfg.n_memory else None
+            if not arrived and tel.pos_enu is not None:
+                points = self.search.peer_arrivals()
+                here = tel.pos_enu[None, :]
+                if peer_arrived(readings.gas, here, points, self.cfg)[0]:
+                    arrived = True
+                    self.arrived_by = "peer"
+                    self._event("peer_arrival", peers=len(points))
+        if arrived and self.arrived_by is None:
+            self.arrived_by = "reading"
         state = build_state(readings, self.cfg, extra)
-        return state, bool(onboard_arrived(readings.gas, self.cfg)[0])
+        return state, arrived
 
     def safe_action(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
         """The offline episode's safety rules (``companion.core.step.safe_actions``) for this UAV,

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from companion.core.belief import TrackedBelief
 from companion.core.memory import SearchMemory, search_features
 from companion.core.perception import PerceptionConfig
 from companion.core.search_policies import SearchInputs, make_search_policy
@@ -73,11 +74,16 @@ class LiveSearch:
         swarm: SwarmLink | None,
         vehicle_seconds_since: Callable[[float], float],
         wind_stale_s: float,
+        belief: TrackedBelief | None = None,
     ) -> None:
         """``vehicle_seconds_since``: the vehicle link's clock (wall monotonic time ->
         vehicle seconds since it); a wind estimate older than ``wind_stale_s`` vehicle
-        seconds reads as unknown."""
+        seconds reads as unknown. ``belief``: the belief state's source belief (its
+        summary follows the 13 memory features)."""
         self.cfg = cfg
+        self.belief = belief
+        if belief is not None:
+            belief.reset(1)
         self.swarm = swarm
         self._since = vehicle_seconds_since
         self.wind_stale_s = wind_stale_s
@@ -94,13 +100,15 @@ class LiveSearch:
     def reset(self) -> None:
         """A new search: nothing remembered."""
         self.memory = SearchMemory(1, self.cfg.detection_level)
+        if self.belief is not None:
+            self.belief.reset(1)
         self._best_wall = -np.inf
         self.first_detection_s = self.first_peer_detection_s = None
         self.peer_detections_used = 0
 
     def features(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> np.ndarray:
-        """(1, 13) features after taking in the (1, k) readings at ``tel``'s position, at
-        ``t_s`` vehicle seconds into the search."""
+        """(1, 13) features (with the belief, (1, 20)) after taking in the (1, k) readings
+        at ``tel``'s position, at ``t_s`` vehicle seconds into the search."""
         pos = np.full((1, 3), np.nan) if tel.pos_enu is None else tel.pos_enu[None, :]
         before = self.memory.best_time[0]
         if tel.pos_enu is not None:
@@ -113,7 +121,7 @@ class LiveSearch:
         if tel.wind is not None and self._since(tel.wind_wall) <= self.wind_stale_s:
             wind = tel.wind[None, :]
             self.last_wind = tel.wind.copy()
-        return search_features(
+        features = search_features(
             self.memory,
             np.nan_to_num(pos),
             wind,
@@ -121,6 +129,11 @@ class LiveSearch:
             self.cfg.arrival_concentration,
             self._swarm_best(t_s),
         )
+        if self.belief is None:
+            return features
+        known = np.array([tel.pos_enu is not None])
+        self.belief.update(SearchInputs(np.asarray(gas, dtype=np.float64), pos, wind, t_s, known))
+        return np.concatenate([features, self.belief.features(pos)], axis=1)
 
     def _swarm_best(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The strongest of the peers' detections, on this search's clock."""
@@ -136,6 +149,15 @@ class LiveSearch:
         if self.first_peer_detection_s is None:
             self.first_peer_detection_s = t_s
         return best.position_enu[None, :].copy(), np.array([best.level]), np.array([t_s - age])
+
+    def peer_arrivals(self) -> np.ndarray:
+        """(m, 3) where peers read the arrival level (their shared detections at it): the
+        points the swarm's arrival test looks around (``episode.peer_arrival_fraction``)."""
+        if self.swarm is None:
+            return np.zeros((0, 3))
+        level = self.cfg.arrival_concentration
+        points = [d.position_enu for d in self.swarm.detections() if d.level >= level]
+        return np.array(points, dtype=np.float64).reshape(-1, 3)
 
     def strongest(self) -> tuple[np.ndarray, float, float] | None:
         """What this UAV shares: its strongest detection ((3,) ENU, level, monotonic time)."""

@@ -22,6 +22,9 @@ sensors:
   noise_variance: 0.1
 episode:
   max_steps: 120
+  # The swarm's arrival test: near a peer's arrival, 0.9 of the arrival level declares it
+  # (docs/perception.md; measured in docs/results.md).
+  peer_arrival_fraction: 0.9
 # Beyond the paper (docs/perception.md): the search state (wind, a memory of detections, the
 # swarm's shared ones), the progress reward, and training's arrival by the on-board test.
 learning:

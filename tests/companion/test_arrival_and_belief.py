@@ -1,0 +1,139 @@
+"""The swarm's arrival test and the belief state: what they declare, what they summarize."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.core.belief import tracked_belief
+from companion.core.memory import N_BELIEF_FEATURES, N_SEARCH_FEATURES, SearchMemory
+from companion.core.search_policies import SearchInputs
+from companion.core.step import perception_config
+from companion.offline.flight import Flight
+from missions import Mission, load_mission, mission_from_dict
+from sim_vehicle import Swarm
+
+
+def quiet(name: str, **episode: object) -> Mission:
+    """The bundled mission without sensor or wind-estimate noise and with a steady wind."""
+    data = load_mission(name).model_dump(mode="json")
+    data["sensors"].update(noise_variance=0.0, wind_noise_std=0.0)
+    data["world"]["plume"].update(wind_direction_std_deg=0.0, gust_std=0.0)
+    data["episode"].update(episode)
+    return mission_from_dict(data, source="test")
+
+
+def placed_flight(mission: Mission, offsets: list[list[float]], seed: int = 0) -> Flight:
+    """An on-board-arrival flight with its UAVs at ``offsets`` (ENU, metres) from the source."""
+    swarm = Swarm(mission, np.random.default_rng(seed), n_agents=len(offsets))
+    flight = Flight(mission, swarm, arrival="onboard")
+    flight.start()
+    source = swarm.map.sources[0]
+    swarm.reset(positions=source + np.array(offsets), map_state=swarm.map)
+    flight.readings = swarm.readings()
+    flight.declared[:] = False
+    flight.memory = SearchMemory(len(offsets), flight.cfg.detection_level)
+    if flight.belief is not None:
+        flight.belief.reset(len(offsets))
+    flight._declare()
+    flight._state()
+    return flight
+
+
+def beside_the_source(mission: Mission) -> list[float]:
+    """A crosswind offset from the source where the mean reading is below the arrival level
+    but at least 0.9 of it: where a UAV held out of the firing ball by a holder hovers."""
+    for north in np.arange(0.5, 3.0, 0.05):
+        flight = placed_flight(mission, [[0.0, float(north), 0.0]])
+        level = flight.readings.gas.mean() / flight.cfg.arrival_concentration
+        if 0.9 <= level < 1.0:
+            return [0.0, float(north), 0.0]
+    raise AssertionError("no point between 0.9 and 1 of the arrival level crosswind")
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.9])
+def test_a_uav_beside_a_peers_arrival_declares_only_with_the_swarms_test(fraction: float) -> None:
+    mission = quiet("wind_plume", peer_arrival_fraction=fraction)
+    beside = beside_the_source(mission)
+    # UAV 0 at the source, UAV 1 beside it below the level, UAV 2 far downwind in the plume.
+    flight = placed_flight(mission, [[0.0, 0.0, 0.0], beside, [15.0, 0.0, 0.0]])
+    assert flight.declared.tolist() == [True, False, False]
+
+    flight.step(np.zeros(3, dtype=np.int64))  # everyone stays one step
+
+    assert flight.declared.tolist() == [True, fraction > 0, False]
+    if fraction:
+        assert flight.declared_true[1]  # it is within th_succ of the source
+
+
+def test_the_swarms_test_needs_a_peers_arrival_not_just_a_strong_reading() -> None:
+    mission = quiet("wind_plume", peer_arrival_fraction=0.9)
+    beside = beside_the_source(mission)
+    flight = placed_flight(mission, [beside, [-30.0, 20.0, 0.0]])
+
+    flight.step(np.zeros(2, dtype=np.int64))
+
+    assert not flight.declared.any()
+
+
+def test_the_belief_state_starts_uniform_and_closes_in_on_the_source_from_hits() -> None:
+    mission = quiet("intermittent_plume")
+    mission = mission.model_copy(
+        update={"learning": mission.learning.model_copy(update={"state": "belief"})}
+    )
+    flight = placed_flight(mission, [[8.0, 0.0, 0.0], [-30.0, 30.0, 0.0]], seed=3)
+    cfg = perception_config(mission, 1.0)
+    assert cfg.state_size == cfg.n_sensors + 4 + 2 + N_SEARCH_FEATURES + N_BELIEF_FEATURES
+
+    fresh = tracked_belief(mission, flight.cfg)
+    fresh.reset(2)
+    uniform = fresh.features(flight.readings.positions)
+    assert uniform.shape == (2, N_BELIEF_FEATURES)
+    np.testing.assert_allclose(uniform[:, 3], 1.0)  # entropy: nothing known
+    assert np.all(np.abs(uniform) <= 1.0)
+
+    source = flight.swarm.map.sources[0]
+    near_prior = fresh.grid.mass_within(0, source, 10.0)
+    for _ in range(30):  # UAV 0 hovers 8 m downwind of the leak, in its hits
+        obs = flight.step(np.zeros(2, dtype=np.int64)).obs
+    belief = flight.belief
+    assert belief is not None
+    near_after = belief.grid.mass_within(0, source, 10.0)
+    assert near_prior < 0.05 and near_after > 0.5
+    features = obs[:, -N_BELIEF_FEATURES:].astype(np.float64)
+    assert features[0, 3] < 0.8  # UAV 0 has learned something
+    # Its belief's mean lies upwind (west) of it, towards the leak.
+    assert features[0, 0] < -0.05 and abs(features[0, 1]) < abs(features[0, 0])
+
+
+def test_one_outcomes_likelihood_is_the_column_of_all_outcomes() -> None:
+    for name in ("intermittent_plume", "wind_plume", "paper_gas_search"):
+        mission = load_mission(name)
+        swarm = Swarm(mission, np.random.default_rng(0))
+        swarm.reset()
+        cfg = perception_config(
+            mission, swarm.map.arrival_concentration, swarm.map.detection_level
+        )
+        grid = tracked_belief(mission, cfg).grid
+        plume = grid.plume.with_wind(np.array([2.0, 0.5]))
+        offsets = np.random.default_rng(1).uniform(-30.0, 30.0, (400, 2))
+        every = grid.likelihood(plume, offsets)
+        np.testing.assert_allclose(every.sum(axis=1), 1.0)
+        for outcome in range(every.shape[1]):
+            one = grid.outcome_likelihood(plume, offsets, outcome)
+            np.testing.assert_allclose(one, every[:, outcome], rtol=0, atol=1e-15)
+
+
+def test_the_belief_skips_uavs_that_are_not_live() -> None:
+    mission = quiet("intermittent_plume")
+    cfg = perception_config(mission, 0.01, 1e-5)
+    belief = tracked_belief(mission, cfg)
+    belief.reset(2)
+    gas = np.full((2, cfg.n_sensors), 0.5)  # many hits
+    positions = np.array([[0.0, 0.0, 12.0], [np.nan, np.nan, np.nan]])
+    belief.update(SearchInputs(gas, positions, np.zeros((2, 3)), 1.0, np.array([True, True])))
+    before = belief.grid.probability.copy()
+    belief.update(SearchInputs(gas, positions, np.zeros((2, 3)), 2.0, np.array([False, True])))
+
+    np.testing.assert_array_equal(belief.grid.probability, before)  # 0 not live, 1 no fix
+    assert np.allclose(before[1], before[1][0])  # still uniform
