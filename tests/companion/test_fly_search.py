@@ -103,11 +103,14 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
         # The wind read over MAVLink (WIND_COV) is the world's, within the estimate noise.
         assert search["wind_enu"] is not None
         assert np.linalg.norm(np.asarray(search["wind_enu"][:2]) - wind) < 1.5
-        # Both get to the source. The first to arrive holds there, and the separation rule
-        # can keep the second out of the small ball where the concentration test fires,
-        # so the second may end at the time limit beside it: the track is what is asserted.
+        # Both get to the source and declare arrival there. The first to arrive holds in
+        # the small ball where the concentration test fires and the separation rule can
+        # keep the second out of it: then the swarm's test (wind_plume's
+        # episode.peer_arrival_fraction) declares it beside the first, from the first's
+        # GAS_HIT at the arrival level.
         assert closest_approach(tmp_path / f"flight{i}.jsonl", source) <= threshold, s
-    assert any(s["reached_source"] for s in summaries), summaries
+        assert s["reached_source"] and s["arrived_by"] in ("reading", "peer"), s
+        assert np.linalg.norm(np.asarray(s["arrived_position_enu"]) - source) <= threshold, s
     downwind, upwind = (s["search"] for s in summaries)
     # The downwind UAV smelled gas at once; the upwind one heard of it first and used it.
     assert downwind["first_detection_s"] is not None and downwind["first_detection_s"] < 5.0

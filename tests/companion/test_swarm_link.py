@@ -17,7 +17,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.core.perception import peer_arrived
+from companion.core.step import perception_config
+from companion.onboard.search import LiveSearch, arrival_level, live_detection_level
 from companion.onboard.swarm_link import SwarmLink
+from missions import load_mission
 from sim_vehicle.mavlink import free_base
 from swarm_common.geodesy import GeodeticFrame
 from swarm_common.payload import DEBUG_ARRAY_LENGTH, DETECTION_ARRAY_ID
@@ -141,3 +145,31 @@ def test_garbage_and_malformed_detections_are_counted_and_receiving_goes_on(
     assert errors["detection_position"] == 1 and errors["detection_age"] == 1
     assert errors["bad_data"] >= 1
     assert all(thread.is_alive() for thread in two._threads)
+
+
+def test_a_peers_arrival_heard_over_the_link_is_where_the_swarms_test_looks(
+    pair: tuple[SwarmLink, SwarmLink, int],
+) -> None:
+    # Prepare: system 2's search (wind_plume: the swarm's test at 0.9 of the level) and
+    # system 1 sharing, first, a detection below the arrival level.
+    one, two, _ = pair
+    mission = load_mission("wind_plume")
+    arrival = arrival_level(mission)
+    cfg = perception_config(mission, arrival, live_detection_level(mission, arrival))
+    search = LiveSearch(cfg, two, lambda wall: time.monotonic() - wall, 10.0)
+    held = np.array([-20.0, 0.0, 12.0])
+    shared = [(held, 0.5 * arrival, time.monotonic())]
+    one.share_detections(lambda: shared[0])
+    near = held + np.array([0.0, 1.5, 0.0])
+    beside = np.full((1, cfg.n_sensors), 0.93 * arrival)  # below the level, above 0.9 of it
+
+    # Execute and assert: a detection below the level is no arrival to look around; once
+    # system 1 shares one at the level, system 2 beside it declares, and far away does not.
+    eventually("2 hears 1's detection", lambda: bool(two.detections()))
+    assert search.peer_arrivals().shape == (0, 3)
+    shared[0] = (held, 1.2 * arrival, time.monotonic())
+    eventually("2 hears 1's arrival", lambda: search.peer_arrivals().shape == (1, 3))
+    np.testing.assert_allclose(search.peer_arrivals()[0], held, atol=1e-4)
+    assert peer_arrived(beside, near[None, :], search.peer_arrivals(), cfg)[0]
+    far = held + np.array([0.0, 6.0, 0.0])
+    assert not peer_arrived(beside, far[None, :], search.peer_arrivals(), cfg)[0]
