@@ -111,9 +111,7 @@ def test_one_outcomes_likelihood_is_the_column_of_all_outcomes() -> None:
         mission = load_mission(name)
         swarm = Swarm(mission, np.random.default_rng(0))
         swarm.reset()
-        cfg = perception_config(
-            mission, swarm.map.arrival_concentration, swarm.map.detection_level
-        )
+        cfg = perception_config(mission, swarm.map.arrival_concentration, swarm.map.detection_level)
         grid = tracked_belief(mission, cfg).grid
         plume = grid.plume.with_wind(np.array([2.0, 0.5]))
         offsets = np.random.default_rng(1).uniform(-30.0, 30.0, (400, 2))
