@@ -7,9 +7,6 @@ simulator's ground truth, the server's status; after each episode the view is to
 that says it is a terminal (``isatty``, what the view asks) gets the redrawn lines, which a
 small terminal model (carriage return, newline, cursor up) turns into the rows a person
 would see.
-
-Tests marked ``xfail(strict=True)`` describe what the view gets wrong today; each turns red
-once it is fixed, so that its marker goes.
 """
 
 from __future__ import annotations
@@ -199,7 +196,8 @@ SERVER_DOWN = re.compile(r"server\s+DOWN \(restarts (?P<restarts>\d+)\)")
 SERVER_NONE = re.compile(r"server\s+\(none: not learning\)")
 BAR = re.compile(r"episodes:\s+\d+%\|[^|]*\|\s*(?P<done>\d+)/(?P<total>\d+) [^\r\n]*")
 EPISODE_LINE = re.compile(
-    r"episode (?P<done>\d+)/(?P<total>\d+): mean score (?P<mean>\S+); (?P<server>server.*)"
+    r"episode (?P<done>\d+)/(?P<total>\d+): mean score (?P<mean>\S+); (?P<uavs>uav.*?); "
+    r"(?P<server>server.*)"
 )
 
 
@@ -318,11 +316,6 @@ def test_log_has_one_line_per_episode_with_its_mean_score_and_the_server(in_a_lo
     assert down is not None and down["restarts"] == "1", lines[2]["server"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="view.py draws the tqdm bar on sys.stderr even when it is no terminal: a log "
-    "gets '\\repisodes:  33%|###3 ...' redraws and '\\r    \\r' clears around each line",
-)
 def test_log_has_no_progress_bar_redraws(in_a_log: Flown) -> None:
     raw = in_a_log.raw
 
@@ -331,11 +324,6 @@ def test_log_has_no_progress_bar_redraws(in_a_log: Flown) -> None:
     assert len([line for line in raw.splitlines() if line.startswith("episode ")]) == 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the log's episode line has the mean score only: a headless run's log never "
-    "says which UAV arrived, crashed or lost its companion",
-)
 def test_log_line_names_each_uav_state_and_score(in_a_log: Flown) -> None:
     lines = [m.group(0) for line in in_a_log.raw.splitlines() if (m := EPISODE_LINE.search(line))]
     expected = [
@@ -449,13 +437,6 @@ def test_terminal_bar_advances_over_the_episodes(on_a_terminal: Flown) -> None:
     assert counts == [0, 1, 2]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="TerminalView.__exit__ closes the status lines (tqdm, position i + 1, leave=True) "
-    "before the bar: tqdm prints each closed line again at the cursor, the bar's row, then "
-    "a newline, so every line lands one row up over a longer one (its tail stays) and the "
-    "bar ends up below them",
-)
 def test_terminal_screen_after_the_run_keeps_each_row_in_place(on_a_terminal: Flown) -> None:
     rows = screen(on_a_terminal.raw)
 
@@ -569,14 +550,11 @@ def test_server_line_says_down_rather_than_the_last_counters(tmp_path: Path) -> 
 def test_server_line_without_learning_says_so(tmp_path: Path) -> None:
     run = new_run(tmp_path, learn=False)
 
-    assert SERVER_NONE.fullmatch(server_line(run.status()))
+    assert SERVER_NONE.fullmatch(server_line(run.status(), learning=False))
+    # A learning run before the server's first status says it waits, not "not learning".
+    assert "waiting" in server_line(new_run(tmp_path / "learn").status(), learning=True)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="an async server has no round (GET /v1/status 'round': null), and server_line "
-    "prints 'round None ' for it",
-)
 def test_server_line_of_an_async_server_has_no_none_round(tmp_path: Path) -> None:
     run = new_run(tmp_path)
     run.state.server = server(round_id=None, version=8, accepted=20, mode="async")
