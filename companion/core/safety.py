@@ -29,28 +29,49 @@ def separation_filter(
     horizon_s: float,
     min_separation: float,
     active: np.ndarray,
+    velocities: np.ndarray | None = None,
+    max_accel: float | None = None,
 ) -> np.ndarray:
     """Actions (n,) with unsafe moves replaced; positions (n, 3) ENU, active (n,) bool.
 
-    Other UAVs are predicted to fly their intended action for ``horizon_s`` seconds; a
-    candidate move is unsafe when its end point is closer than ``min_separation`` to any
-    other active UAV's predicted end point and closer than that UAV is now (moves that
-    open a gap are always allowed, so two UAVs that start too close can separate).
+    Other UAVs are predicted to fly their intended action for ``horizon_s`` seconds, at its
+    speed from now on (what a neighbour's reported velocity says, in flight); a candidate
+    move is unsafe when it comes closer than ``min_separation`` to any other active UAV
+    and closer than that UAV is now (moves that open a gap are always allowed, so two UAVs
+    that start too close can separate). With ``velocities`` (n, 3) and ``max_accel`` a
+    UAV's own candidate moves are flown as the point mass flies them from its velocity
+    (:func:`predicted_paths`) and the gap is the closest along both paths at the same
+    times: its momentum counts, and so do paths that cross between their end points.
+    Without them, only the straight moves' end points are compared. A second pass checks
+    the moves chosen against the others' replacements, so two UAVs that both give way do
+    not give way into each other.
     """
     positions = np.asarray(positions, dtype=np.float64)
     actions = np.asarray(actions, dtype=np.int64)
     n = positions.shape[0]
     if n < 2:
         return actions
-    step = DIRECTIONS * speed * horizon_s  # (27, 3)
-    predicted = positions + step[actions]  # (n, 3)
-    candidates = positions[:, None, :] + step[None, :, :]  # (n, 27, 3)
-    gap_after = np.linalg.norm(candidates[:, :, None, :] - predicted[None, None, :, :], axis=-1)
+    if velocities is None or max_accel is None:
+        times = np.ones(1)
+        paths = (DIRECTIONS * speed * horizon_s)[None, :, None, :].repeat(n, axis=0)
+    else:
+        paths = predicted_paths(
+            np.asarray(velocities, dtype=np.float64), speed, horizon_s, max_accel
+        )
+        times = np.arange(1, paths.shape[2] + 1) / paths.shape[2]
+    candidates = positions[:, None, None, :] + paths  # (n, 27, s, 3)
+    steady = (DIRECTIONS * speed * horizon_s)[:, None, :] * times[None, :, None]  # (27, s, 3)
     gap_now = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)  # (n, n)
     others = active[None, :] & ~np.eye(n, dtype=bool)  # (n, n)
-    unsafe_pair = (gap_after < min_separation) & (gap_after < gap_now[:, None, :])
-    unsafe = np.any(unsafe_pair & others[:, None, :], axis=2)  # (n, 27)
-    return _replace_unsafe(actions, unsafe & active[:, None])
+    for _ in range(2):
+        # The others on their moves at the moves' speed: what their velocities say live.
+        intended = positions[:, None, :] + steady[actions]  # (n, s, 3)
+        gaps = np.linalg.norm(candidates[:, :, None] - intended[None, None], axis=-1)
+        closest = gaps.min(axis=-1)  # (n, 27, n): the closest along the paths
+        unsafe_pair = (closest < min_separation) & (closest < gap_now[:, None, :])
+        unsafe = np.any(unsafe_pair & others[:, None, :], axis=2)  # (n, 27)
+        actions = _replace_unsafe(actions, unsafe & active[:, None])
+    return actions
 
 
 def obstacle_filter(

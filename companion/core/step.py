@@ -111,6 +111,11 @@ def safe_actions(
             ep.decision_period,
             safety.min_separation,
             np.concatenate([np.asarray(active, dtype=bool), np.ones(others.shape[0], bool)]),
+            # The others' own velocities do not matter: their moves are not changed.
+            velocities=np.vstack(
+                [np.asarray(velocities, dtype=np.float64).reshape(n, 3), 0 * others]
+            ),
+            max_accel=safety.max_accel,
         )[:n]
     return actions
 

@@ -35,6 +35,45 @@ def test_moves_that_open_a_gap_are_allowed_when_already_too_close():
     assert out[0] == WEST
 
 
+NORTH = int(best_direction(np.array([[0.0, 1.0, 0]]))[0])
+
+
+def closest_along(pos, vel, actions, speed, accel):
+    """The closest two UAVs come along their predicted paths over one second."""
+    paths = predicted_paths(vel, speed, 1.0, accel, samples=20)
+    a = pos[0] + paths[0, actions[0]]
+    b = pos[1] + paths[1, actions[1]]
+    return float(np.linalg.norm(a - b, axis=1).min())
+
+
+def test_paths_that_cross_between_their_end_points_are_kept_apart():
+    # Two UAVs at 4 m/s on crossing courses: their end points a second on are 2.8 m apart,
+    # but half-way both are at the crossing.
+    pos = np.array([[-2.0, 0, 10], [0.0, -2.0, 10]])
+    vel = np.array([[4.0, 0, 0], [0.0, 4.0, 0]])
+    actions = np.array([EAST, NORTH])
+    assert closest_along(pos, vel, actions, 4.0, 3.0) < 0.5
+
+    ends_only = separation_filter(pos, actions, 4.0, 1.0, 2.0, np.ones(2, bool))
+    along = separation_filter(pos, actions, 4.0, 1.0, 2.0, np.ones(2, bool), vel, 3.0)
+
+    np.testing.assert_array_equal(ends_only, actions)  # the end points alone look safe
+    assert not np.array_equal(along, actions)
+    assert closest_along(pos, vel, along, 4.0, 3.0) > closest_along(pos, vel, actions, 4.0, 3.0)
+
+
+def test_momentum_toward_a_neighbour_counts():
+    # Flying east at 2 m/s towards a hovering UAV 3.2 m ahead: keeping on east's straight
+    # end point (2, 0) would look 1.2 m off, and the move given instead keeps 2 m along
+    # its path, the drift east while it brakes included.
+    pos = np.array([[0.0, 0, 10], [3.2, 0, 10]])
+    vel = np.array([[2.0, 0, 0], [0.0, 0, 0]])
+    actions = np.array([EAST, STAY])
+    out = separation_filter(pos, actions, 2.0, 1.0, 2.0, np.ones(2, bool), vel, 3.0)
+    assert out[0] != EAST
+    assert closest_along(pos, vel, out, 2.0, 3.0) >= 2.0 - 0.05
+
+
 def test_obstacle_rule_counts_momentum_toward_a_tower():
     # A UAV 2 m from a tower's surface, flying at it at 2 m/s: a sideways move would still
     # carry it within the keep-clear distance (acceleration-limited), so it is replaced.
