@@ -216,6 +216,20 @@ class TrackedBelief:
             plume = self.grid.plume.with_wind(self.grid.usable_wind(winds[i]))
             self.grid.update(int(i), plume, pos[i, :2], int(outcomes[i]))
 
+    def summary(self, row: int) -> dict[str, object]:
+        """Belief ``row`` for a report: its mean and most probable cell (east, north,
+        metres), its spread (m) and its entropy over log(cells)."""
+        p = self.grid.probability[row]
+        cells = self.grid.cells
+        mean = p @ cells
+        spread = float(np.sqrt(max(float(p @ (cells**2).sum(axis=1) - mean @ mean), 0.0)))
+        return {
+            "mean_en": np.round(mean, 2).tolist(),
+            "mode_en": np.round(cells[int(np.argmax(p))], 2).tolist(),
+            "spread_m": round(spread, 2),
+            "entropy": round(float(-xlogy(p, p).sum()) / self._log_cells, 4),
+        }
+
     def features(self, positions: np.ndarray) -> np.ndarray:
         """(n, memory.N_BELIEF_FEATURES) the summary of each UAV's belief seen from (n, 3)
         ``positions`` (the module's table)."""

@@ -171,10 +171,13 @@ class LiveSearch:
 
     def summary(self) -> dict[str, object]:
         """For the flight summary: the last wind used, this UAV's detections and its use
-        of the peers' (vehicle seconds into the search)."""
+        of the peers' (vehicle seconds into the search), and with the belief state where
+        it believes the source is."""
         mem = self.memory
         detected = bool(mem.detected[0])
+        belief = None if self.belief is None else self.belief.summary(0)
         return {
+            "belief": belief,
             "wind_enu": None if self.last_wind is None else np.round(self.last_wind, 3).tolist(),
             "detected": detected,
             "first_detection_s": self.first_detection_s,

@@ -10,6 +10,9 @@ swarm:
   n_uavs: 3
   min_source_distance: 25.0
 world:
+  # A new map (towers, the source anywhere) every episode: with 20 episodes on one map the
+  # policy learned where that map's source was, not a search (docs/results.md).
+  map_change_period: 1
   obstacles: {count: 6}
   sources:
     - {position: null, height: 12.0, strength: 1.0}
@@ -28,9 +31,11 @@ sensors:
   noise_variance: 0.1
 episode:
   max_steps: 150
-# Beyond the paper (docs/perception.md): the search state (wind, a memory of detections, the
-# swarm's shared ones), the progress reward, and training's arrival by the on-board test.
+  peer_arrival_fraction: 0.9  # the swarm's arrival test (docs/perception.md)
+# Beyond the paper (docs/perception.md): the belief state (the search state's wind, memory
+# of detections and the swarm's shared ones, and a summary of the UAV's belief over where
+# the source is), the progress reward, and training's arrival by the on-board test.
 learning:
-  state: search
+  state: belief
   reward: progress
   train_arrival: onboard

@@ -26,6 +26,8 @@ from missions import load_mission
 from sim_vehicle.mavlink import RESET_VEHICLE, SIM_CMD_RESET, MavlinkServer, PortPlan, free_base
 
 CHECKPOINT = Path(__file__).parent.parent / "data" / "wind_search.safetensors"
+BELIEF_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_belief.safetensors"
+"""``companion train --mission intermittent_plume --seed 0`` (the belief state)."""
 SPEEDUP = 5.0
 MISSION = "wind_plume"
 STARTS = ((-5.0, 3.0), (-42.0, 22.0))
@@ -139,3 +141,50 @@ def test_cast_and_surge_flies_live_from_the_autopilots_wind(server: Any, tmp_pat
     assert closest_approach(tmp_path / "flight.jsonl", source) <= threshold, summary
     if summary["reached_source"]:  # the concentration test fired: it holds there
         assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= threshold
+
+
+@pytest.fixture
+def intermittent_server() -> Any:
+    mission = load_mission("intermittent_plume")
+    base = free_base(1, 4)
+    ports = PortPlan(
+        tcp_base=base, udp_client_base=base + 1, udp_server_base=base + 2, tcp_stride=1
+    )
+    sim = MavlinkServer(mission, n_vehicles=1, flavour="px4", speedup=SPEEDUP, ports=ports, seed=4)
+    sim.start()
+    try:
+        source = np.asarray(sim.world.swarm.map.sources[0])
+        place(f"tcp:127.0.0.1:{ports.tcp(0)}", 1, (float(source[0]) + 8.0, float(source[1])))
+        yield sim, ports
+    finally:
+        sim.stop()
+
+
+def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
+    intermittent_server: Any, tmp_path: Path
+) -> None:
+    # One companion 8 m downwind of the leak in the intermittent plume, on the belief state:
+    # its belief is kept on board from its own hits and misses and the autopilot's wind.
+    sim, ports = intermittent_server
+    summary_path = tmp_path / "summary.json"
+    cmd = [
+        sys.executable, "-m", "companion.cli", "fly",
+        "--connect", f"udpin:127.0.0.1:{ports.udp_client(0)}",
+        "--mission", "intermittent_plume", "--model", str(BELIEF_CHECKPOINT), "--end", "hold",
+        "--time-limit", "40", "--summary", str(summary_path),
+        "--log", str(tmp_path / "flight.jsonl"),
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    summary = json.loads(summary_path.read_text())
+
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    search = summary["search"]
+    assert search["detected"] and search["wind_enu"] is not None, search
+    belief = search["belief"]
+    source = np.asarray(sim.world.swarm.map.sources[0])
+    # Nothing was known at the start (entropy 1 over 625 cells); the hits narrowed it down
+    # to a few cells, around the leak.
+    assert belief["entropy"] < 0.6, belief
+    assert np.linalg.norm(np.asarray(belief["mean_en"]) - source[:2]) < 10.0, (belief, source)
+    if summary["reached_source"]:
+        assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= 3.0
