@@ -27,7 +27,9 @@ from sim_vehicle.mavlink import RESET_VEHICLE, SIM_CMD_RESET, MavlinkServer, Por
 
 CHECKPOINT = Path(__file__).parent.parent / "data" / "wind_search.safetensors"
 BELIEF_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_belief.safetensors"
-"""``companion train --mission intermittent_plume --seed 0`` (the belief state)."""
+"""The belief state: ``companion train --mission intermittent_plume --state belief --set
+world.map_change_period=1`` (seed 0), before the mission took up both and the swarm's arrival
+test; 37% success on unseen maps, the best of the belief-state runs (docs/results.md)."""
 SPEEDUP = 5.0
 MISSION = "wind_plume"
 STARTS = ((-5.0, 3.0), (-42.0, 22.0))
