@@ -322,9 +322,9 @@ class Episode(_Section):
     peer_arrival_fraction: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
     """The swarm's arrival test: a UAV within ``peer_arrival_radius`` of where a peer
     declared arrival (its shared detection at the arrival level) declares arrival at this
-    fraction of the arrival level; 0 (the default) turns it off. The first UAV to arrive holds in the
-    small volume where the concentration test fires, and the separation rule keeps the
-    next ones out of it (docs/perception.md)."""
+    fraction of the arrival level; 0 (the default) turns it off. The first UAV to arrive
+    holds in the small volume where the concentration test fires, and the separation rule
+    keeps the next ones out of it (docs/perception.md)."""
     peer_arrival_radius: PositiveFloat = 4.0
     """Metres from a peer's arrival within which the swarm's arrival test applies."""
     end_on_collision: bool = True
