@@ -31,6 +31,9 @@ def separation_filter(
     active: np.ndarray,
     velocities: np.ndarray | None = None,
     max_accel: float | None = None,
+    *,
+    movable: np.ndarray | None = None,
+    passes: int = 2,
 ) -> np.ndarray:
     """Actions (n,) with unsafe moves replaced; positions (n, 3) ENU, active (n,) bool.
 
@@ -42,9 +45,12 @@ def separation_filter(
     UAV's own candidate moves are flown as the point mass flies them from its velocity
     (:func:`predicted_paths`) and the gap is the closest along both paths at the same
     times: its momentum counts, and so do paths that cross between their end points.
-    Without them, only the straight moves' end points are compared. A second pass checks
-    the moves chosen against the others' replacements, so two UAVs that both give way do
-    not give way into each other.
+    Without them, only the straight moves' end points are compared. A second pass (of
+    ``passes``) checks the moves against the others' replacements, so that two UAVs that
+    both give way do not give way into each other. Only ``movable`` (n,) rows are replaced
+    (default: all): a live companion's neighbours keep the moves they report, which their
+    own rule already chose (replacing them in its first pass, replacements it cannot see,
+    let two real SITLs come within 0.95 m of each other).
     """
     positions = np.asarray(positions, dtype=np.float64)
     actions = np.asarray(actions, dtype=np.int64)
@@ -63,15 +69,17 @@ def separation_filter(
     steady = (DIRECTIONS * speed * horizon_s)[:, None, :] * times[None, :, None]  # (27, s, 3)
     gap_now = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)  # (n, n)
     others = active[None, :] & ~np.eye(n, dtype=bool)  # (n, n)
-    for _ in range(2):
+    movable = np.ones(n, dtype=bool) if movable is None else np.asarray(movable, dtype=bool)
+    given = actions
+    for _ in range(passes):
         # The others on their moves at the moves' speed: what their velocities say live.
         intended = positions[:, None, :] + steady[actions]  # (n, s, 3)
         gaps = np.linalg.norm(candidates[:, :, None] - intended[None, None], axis=-1)
         closest = gaps.min(axis=-1)  # (n, 27, n): the closest along the paths
         unsafe_pair = (closest < min_separation) & (closest < gap_now[:, None, :])
         unsafe = np.any(unsafe_pair & others[:, None, :], axis=2)  # (n, 27)
-        actions = _replace_unsafe(actions, unsafe & active[:, None])
-    return actions
+        actions = _replace_unsafe(actions, unsafe & (active & movable)[:, None])
+    return np.where(movable, actions, given)
 
 
 def obstacle_filter(

@@ -81,7 +81,8 @@ def safe_actions(
     ``velocities``, ``nearest_offset``, ``positions``: (n, 3) ENU; ``nearest_clearance`` and
     ``active`` (UAVs still in the air and taking part): (n,). ``other_positions`` (m, 3) and
     ``other_actions`` (m,) are swarm members outside this batch (a live UAV's neighbours),
-    predicted on their moves as the batch's own UAVs are; their actions are not changed.
+    predicted on their moves as the batch's own UAVs are; their actions are not changed
+    (the rule's second pass sees them as they are: they report moves their own rule chose).
     """
     safety, ep = mission.safety, mission.episode
     actions = np.asarray(actions, dtype=np.int64)
@@ -116,6 +117,7 @@ def safe_actions(
                 [np.asarray(velocities, dtype=np.float64).reshape(n, 3), 0 * others]
             ),
             max_accel=safety.max_accel,
+            movable=np.arange(n + others.shape[0]) < n,
         )[:n]
     return actions
 

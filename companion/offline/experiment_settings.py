@@ -68,7 +68,8 @@ SEARCH_STATE = (
     ("learning.reward", "progress"),
     ("learning.train_arrival", "onboard"),
 )
-"""What the wind and intermittent missions default to, applied to the isotropic one."""
+"""What the wind mission defaults to (the intermittent one: the belief state), applied to
+the isotropic one."""
 
 
 def eval_policies(experiment: str) -> tuple[str, ...]:

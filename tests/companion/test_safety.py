@@ -137,3 +137,23 @@ def test_a_tower_head_on_is_flown_around_not_waited_in_front_of():
         pos = pos + vel * horizon
     assert pos[0] > centre[0] + radius + 1.0, f"never got past the tower: {pos}"
     assert closest >= keep_clear - 0.35  # it slid along, it did not cut through
+
+
+def test_a_live_neighbours_reported_move_is_kept_and_given_way_to():
+    # Head-on at 2 m/s, 4 m apart: offline both give way; a live companion (row 0) cannot
+    # change its neighbour's move (row 1), so it gives way alone, against that move.
+    pos = np.array([[0.0, 0, 10], [4.0, 0, 10]])
+    vel = np.array([[2.0, 0, 0], [-2.0, 0, 0]])
+    actions = np.array([EAST, WEST])
+    both = separation_filter(pos, actions, 2.0, 1.0, 2.0, np.ones(2, bool), vel, 3.0)
+    live = separation_filter(
+        pos, actions, 2.0, 1.0, 2.0, np.ones(2, bool), vel, 3.0, movable=np.array([True, False])
+    )
+
+    assert both[0] != EAST and both[1] != WEST
+    assert live[1] == WEST and live[0] != EAST
+    # Giving way alone cannot keep 2 m at a closing speed of 4 m/s, but it keeps them
+    # from touching (1 m, centre to centre), which keeping on would not.
+    assert (
+        closest_along(pos, vel, live, 2.0, 3.0) > 1.0 > closest_along(pos, vel, actions, 2.0, 3.0)
+    )
