@@ -124,6 +124,7 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
         assert upwind["first_peer_detection_s"] <= upwind["first_detection_s"]
 
 
+@pytest.mark.slow  # 6.5 s; the default run flies the learned search and belief states live
 def test_cast_and_surge_flies_live_from_the_autopilots_wind(server: Any, tmp_path: Path) -> None:
     sim, ports, _ = server
     summary_path = tmp_path / "summary.json"
