@@ -36,14 +36,14 @@ UAV's own belief, :meth:`TrackedBelief.features` (``N_BELIEF_FEATURES`` values, 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import ndtr, pdtr, xlogy
 
+from companion.core.memory import capped_offset
 from companion.core.perception import PerceptionConfig
-from companion.core.search_policies import SearchArena, SearchInputs, WindTracker
+from companion.core.search_policies import SearchArena, SearchInputs, WindTracker, rule_noise_std
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, Plume, make_plume
 
@@ -216,52 +216,47 @@ class TrackedBelief:
             plume = self.grid.plume.with_wind(self.grid.usable_wind(winds[i]))
             self.grid.update(int(i), plume, pos[i, :2], int(outcomes[i]))
 
+    def _moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every belief's mean (n, 2), spread sqrt(var_east + var_north) (n,), entropy
+        over log(cells) (n,) and most probable cell (n, 2)."""
+        p = self.grid.probability
+        cells = self.grid.cells
+        mean = p @ cells
+        var = p @ (cells**2) - mean**2
+        spread = np.sqrt(np.maximum(var.sum(axis=1), 0.0))
+        entropy = -xlogy(p, p).sum(axis=1) / self._log_cells
+        return mean, spread, entropy, cells[np.argmax(p, axis=1)]
+
     def summary(self, row: int) -> dict[str, object]:
         """Belief ``row`` for a report: its mean and most probable cell (east, north,
         metres), its spread (m) and its entropy over log(cells)."""
-        p = self.grid.probability[row]
-        cells = self.grid.cells
-        mean = p @ cells
-        spread = float(np.sqrt(max(float(p @ (cells**2).sum(axis=1) - mean @ mean), 0.0)))
+        mean, spread, entropy, mode = self._moments()
         return {
-            "mean_en": np.round(mean, 2).tolist(),
-            "mode_en": np.round(cells[int(np.argmax(p))], 2).tolist(),
-            "spread_m": round(spread, 2),
-            "entropy": round(float(-xlogy(p, p).sum()) / self._log_cells, 4),
+            "mean_en": np.round(mean[row], 2).tolist(),
+            "mode_en": np.round(mode[row], 2).tolist(),
+            "spread_m": round(float(spread[row]), 2),
+            "entropy": round(float(entropy[row]), 4),
         }
 
     def features(self, positions: np.ndarray) -> np.ndarray:
         """(n, memory.N_BELIEF_FEATURES) the summary of each UAV's belief seen from (n, 3)
         ``positions`` (the module's table)."""
-        p = self.grid.probability
-        cells = self.grid.cells
         here = np.nan_to_num(np.asarray(positions, dtype=np.float64)[:, :2])
-        mean = p @ cells  # (n, 2)
-        var = p @ (cells**2) - mean**2
-        spread = np.sqrt(np.maximum(var.sum(axis=1), 0.0)) / self.length_scale
-        entropy = -xlogy(p, p).sum(axis=1) / self._log_cells
-        mode = cells[np.argmax(p, axis=1)]
+        mean, spread, entropy, mode = self._moments()
+        cells = self.grid.cells
         near = np.linalg.norm(cells[None, :, :] - here[:, None, :], axis=2) <= self.near_radius
         return np.column_stack(
             [
-                _capped((mean - here) / self.length_scale),
-                np.minimum(spread, 1.0),
+                capped_offset(mean, here, self.length_scale),
+                np.minimum(spread / self.length_scale, 1.0),
                 np.clip(entropy, 0.0, 1.0),
-                _capped((mode - here) / self.length_scale),
-                (p * near).sum(axis=1),
+                capped_offset(mode, here, self.length_scale),
+                (self.grid.probability * near).sum(axis=1),
             ]
         )
 
 
 def tracked_belief(mission: Mission, cfg: PerceptionConfig) -> TrackedBelief:
     """The belief state's beliefs for ``mission`` with ``cfg``'s arrival and detection
-    levels; the noise is the mission's automatic rule's (the detection level is 3 standard
-    deviations of the mean of the k readings), as a live companion knows it."""
-    noise_std = cfg.detection_level / 3.0 * math.sqrt(cfg.n_sensors)
-    return TrackedBelief(SearchArena.of(mission, cfg, noise_std), mission)
-
-
-def _capped(v: np.ndarray) -> np.ndarray:
-    """(n, 2) vectors with their norm held at 1."""
-    norm = np.linalg.norm(v, axis=1, keepdims=True)
-    return np.where(norm > 1.0, v / np.maximum(norm, 1e-12), v)
+    levels; the noise is the mission's automatic rule's, as a live companion knows it."""
+    return TrackedBelief(SearchArena.of(mission, cfg, rule_noise_std(cfg)), mission)

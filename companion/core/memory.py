@@ -34,6 +34,7 @@ __all__ = [
     "N_SEARCH_FEATURES",
     "WIND_SCALE",
     "SearchMemory",
+    "capped_offset",
     "level",
     "search_features",
 ]
@@ -98,8 +99,8 @@ class SearchMemory:
         return pos, levels, when
 
 
-def _offset(target: np.ndarray, positions: np.ndarray, length_scale: float) -> np.ndarray:
-    """(n, 3) offset to each target / length_scale with the norm held at 1; 0 where NaN."""
+def capped_offset(target: np.ndarray, positions: np.ndarray, length_scale: float) -> np.ndarray:
+    """(n, d) offset to each target / length_scale with the norm held at 1; 0 where NaN."""
     delta = (np.asarray(target, dtype=np.float64) - positions) / length_scale
     norm = np.linalg.norm(delta, axis=1, keepdims=True)
     scaled = np.where(norm > 1.0, delta / np.maximum(norm, 1e-12), delta)
@@ -138,10 +139,10 @@ def search_features(
     return np.concatenate(
         [
             wind_part,
-            _offset(memory.last_position, pos, length_scale),
+            capped_offset(memory.last_position, pos, length_scale),
             _age(memory.last_time, t, time_scale)[:, None],
             own_level[:, None],
-            _offset(s_pos, pos, length_scale),
+            capped_offset(s_pos, pos, length_scale),
             _age(s_time, t, time_scale)[:, None],
             swarm_level[:, None],
         ],

@@ -41,6 +41,7 @@ __all__ = [
     "SourceApproach",
     "WindTracker",
     "make_search_policy",
+    "rule_noise_std",
     "steer",
 ]
 
@@ -323,6 +324,13 @@ def unit_moves(horizontal_only: bool = True) -> np.ndarray:
     return np.flatnonzero(DIRECTIONS[:, 2] == 0.0)
 
 
+def rule_noise_std(cfg: PerceptionConfig) -> float:
+    """One reading's noise standard deviation as the mission's automatic detection rule
+    implies it (the detection level is 3 standard deviations of the mean of the k
+    readings): what a live companion knows of its sensor's noise."""
+    return cfg.detection_level / 3.0 * math.sqrt(cfg.n_sensors)
+
+
 def make_search_policy(
     name: str,
     mission: Mission,
@@ -341,7 +349,7 @@ def make_search_policy(
     belief for the whole swarm, updated with every UAV's readings (cast-surge ignores it).
     """
     if noise_std is None:
-        noise_std = cfg.detection_level / 3.0 * math.sqrt(cfg.n_sensors)
+        noise_std = rule_noise_std(cfg)
     arena = SearchArena.of(mission, cfg, noise_std)
     # Imported here, not at the top: both strategies build on this module's parts.
     if name == "cast-surge":

@@ -571,8 +571,10 @@ class Agent:
         extra = None
         arrived = bool(onboard_arrived(readings.gas, self.cfg)[0])
         if self.search is not None and tel is not None:
-            features = self.search.features(readings.gas, tel, t_s)
-            extra = features if self.cfg.n_memory else None
+            if self.cfg.n_memory:
+                extra = self.search.features(readings.gas, tel, t_s)
+            else:
+                self.search.take_in(readings.gas, tel, t_s)
             if not arrived and tel.pos_enu is not None:
                 points = self.search.peer_arrivals()
                 here = tel.pos_enu[None, :]

@@ -90,6 +90,8 @@ class LiveSearch:
         self.memory = SearchMemory(1, cfg.detection_level)
         self._best_wall = -np.inf
         self.last_wind: np.ndarray | None = None
+        self._wind = np.full((1, 3), np.nan)
+        """The wind estimate of the latest readings (NaN: unknown or stale)."""
         self.peer_detections_used = 0
         """Decisions whose state carried a peer's detection."""
         self.first_peer_detection_s: float | None = None
@@ -106,9 +108,11 @@ class LiveSearch:
         self.first_detection_s = self.first_peer_detection_s = None
         self.peer_detections_used = 0
 
-    def features(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> np.ndarray:
-        """(1, 13) features (with the belief, (1, 20)) after taking in the (1, k) readings
-        at ``tel``'s position, at ``t_s`` vehicle seconds into the search."""
+    def take_in(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> None:
+        """Take in the (1, k) readings at ``tel``'s position, ``t_s`` vehicle seconds into
+        the search: the memory (what the swarm link shares), the wind and the belief. All a
+        companion without a memory state needs (its detections still feed the swarm's
+        arrival test); :meth:`features` does it too."""
         pos = np.full((1, 3), np.nan) if tel.pos_enu is None else tel.pos_enu[None, :]
         before = self.memory.best_time[0]
         if tel.pos_enu is not None:
@@ -117,22 +121,30 @@ class LiveSearch:
             self._best_wall = time.monotonic()
         if self.first_detection_s is None and self.memory.detected[0]:
             self.first_detection_s = t_s
-        wind = np.full((1, 3), np.nan)
+        self._wind = np.full((1, 3), np.nan)
         if tel.wind is not None and self._since(tel.wind_wall) <= self.wind_stale_s:
-            wind = tel.wind[None, :]
+            self._wind = tel.wind[None, :]
             self.last_wind = tel.wind.copy()
+        if self.belief is not None:
+            known = np.array([tel.pos_enu is not None])
+            inputs = SearchInputs(np.asarray(gas, dtype=np.float64), pos, self._wind, t_s, known)
+            self.belief.update(inputs)
+
+    def features(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> np.ndarray:
+        """(1, 13) features (with the belief, (1, 20)) after taking in the (1, k) readings
+        at ``tel``'s position, at ``t_s`` vehicle seconds into the search."""
+        self.take_in(gas, tel, t_s)
+        pos = np.zeros((1, 3)) if tel.pos_enu is None else tel.pos_enu[None, :]
         features = search_features(
             self.memory,
-            np.nan_to_num(pos),
-            wind,
+            pos,
+            self._wind,
             t_s,
             self.cfg.arrival_concentration,
             self._swarm_best(t_s),
         )
         if self.belief is None:
             return features
-        known = np.array([tel.pos_enu is not None])
-        self.belief.update(SearchInputs(np.asarray(gas, dtype=np.float64), pos, wind, t_s, known))
         return np.concatenate([features, self.belief.features(pos)], axis=1)
 
     def _swarm_best(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

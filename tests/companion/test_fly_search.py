@@ -15,6 +15,8 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -57,21 +59,48 @@ def closest_approach(log: Path, source: np.ndarray) -> float:
     return float(np.linalg.norm(positions - source, axis=1).min())
 
 
-@pytest.fixture
-def server() -> Any:
-    mission = load_mission(MISSION)
-    base = free_base(1, 8)
+@contextmanager
+def running_sim(mission_name: str, n: int, seed: int) -> Iterator[tuple[Any, PortPlan, int]]:
+    """A sim_vehicle server of n PX4-flavoured vehicles; its ports and a free swarm base."""
+    base = free_base(1, 4 * n)
     ports = PortPlan(
-        tcp_base=base, udp_client_base=base + 2, udp_server_base=base + 4, tcp_stride=1
+        tcp_base=base, udp_client_base=base + n, udp_server_base=base + 2 * n, tcp_stride=1
     )
-    sim = MavlinkServer(mission, n_vehicles=2, flavour="px4", speedup=SPEEDUP, ports=ports, seed=1)
+    mission = load_mission(mission_name)
+    sim = MavlinkServer(
+        mission, n_vehicles=n, flavour="px4", speedup=SPEEDUP, ports=ports, seed=seed
+    )
     sim.start()
     try:
-        for i, start in enumerate(STARTS):
-            place(f"tcp:127.0.0.1:{ports.tcp(i)}", i + 1, start)
-        yield sim, ports, base + 6
+        yield sim, ports, base + 3 * n
     finally:
         sim.stop()
+
+
+def fly_one(
+    ports: PortPlan, mission: str, flying: list[str], time_limit: int, tmp_path: Path
+) -> tuple[subprocess.CompletedProcess[str], dict[str, Any]]:
+    """One `companion fly` on vehicle 1 (``flying``: --model or --policy and its value),
+    holding at the end; its completed process and summary."""
+    summary_path = tmp_path / "summary.json"
+    cmd = [
+        sys.executable, "-m", "companion.cli", "fly",
+        "--connect", f"udpin:127.0.0.1:{ports.udp_client(0)}",
+        "--mission", mission, *flying, "--end", "hold",
+        "--time-limit", str(time_limit), "--summary", str(summary_path),
+        "--log", str(tmp_path / "flight.jsonl"),
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    return done, json.loads(summary_path.read_text())
+
+
+@pytest.fixture
+def server() -> Iterator[tuple[Any, PortPlan, int]]:
+    with running_sim(MISSION, 2, seed=1) as (sim, ports, swarm_base):
+        for i, start in enumerate(STARTS):
+            place(f"tcp:127.0.0.1:{ports.tcp(i)}", i + 1, start)
+        yield sim, ports, swarm_base
 
 
 def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_detection(
@@ -127,18 +156,8 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
 @pytest.mark.slow  # 6.5 s; the default run flies the learned search and belief states live
 def test_cast_and_surge_flies_live_from_the_autopilots_wind(server: Any, tmp_path: Path) -> None:
     sim, ports, _ = server
-    summary_path = tmp_path / "summary.json"
-    cmd = [
-        sys.executable, "-m", "companion.cli", "fly",
-        "--connect", f"udpin:127.0.0.1:{ports.udp_client(0)}",
-        "--mission", MISSION, "--policy", "cast-surge", "--end", "hold",
-        "--time-limit", "90", "--summary", str(summary_path),
-        "--log", str(tmp_path / "flight.jsonl"),
-    ]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    summary = json.loads(summary_path.read_text())
+    _, summary = fly_one(ports, MISSION, ["--policy", "cast-surge"], 90, tmp_path)
 
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     source = np.asarray(sim.world.swarm.map.sources[0])
     threshold = load_mission(MISSION).episode.success_threshold
     assert closest_approach(tmp_path / "flight.jsonl", source) <= threshold, summary
@@ -147,20 +166,11 @@ def test_cast_and_surge_flies_live_from_the_autopilots_wind(server: Any, tmp_pat
 
 
 @pytest.fixture
-def intermittent_server() -> Any:
-    mission = load_mission("intermittent_plume")
-    base = free_base(1, 4)
-    ports = PortPlan(
-        tcp_base=base, udp_client_base=base + 1, udp_server_base=base + 2, tcp_stride=1
-    )
-    sim = MavlinkServer(mission, n_vehicles=1, flavour="px4", speedup=SPEEDUP, ports=ports, seed=4)
-    sim.start()
-    try:
+def intermittent_server() -> Iterator[tuple[Any, PortPlan, int]]:
+    with running_sim("intermittent_plume", 1, seed=4) as (sim, ports, swarm_base):
         source = np.asarray(sim.world.swarm.map.sources[0])
         place(f"tcp:127.0.0.1:{ports.tcp(0)}", 1, (float(source[0]) + 8.0, float(source[1])))
-        yield sim, ports
-    finally:
-        sim.stop()
+        yield sim, ports, swarm_base
 
 
 def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
@@ -168,19 +178,10 @@ def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
 ) -> None:
     # One companion 8 m downwind of the leak in the intermittent plume, on the belief state:
     # its belief is kept on board from its own hits and misses and the autopilot's wind.
-    sim, ports = intermittent_server
-    summary_path = tmp_path / "summary.json"
-    cmd = [
-        sys.executable, "-m", "companion.cli", "fly",
-        "--connect", f"udpin:127.0.0.1:{ports.udp_client(0)}",
-        "--mission", "intermittent_plume", "--model", str(BELIEF_CHECKPOINT), "--end", "hold",
-        "--time-limit", "40", "--summary", str(summary_path),
-        "--log", str(tmp_path / "flight.jsonl"),
-    ]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    summary = json.loads(summary_path.read_text())
+    sim, ports, _ = intermittent_server
+    flying = ["--model", str(BELIEF_CHECKPOINT)]
+    _, summary = fly_one(ports, "intermittent_plume", flying, 40, tmp_path)
 
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     search = summary["search"]
     assert search["detected"] and search["wind_enu"] is not None, search
     belief = search["belief"]
