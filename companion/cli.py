@@ -620,7 +620,11 @@ def _fly_with(
                 client_id = args.client_id or f"uav{link.target_system}"
                 background = BackgroundClient(FedClient(args.fedserver, client_id, token))
             learner = OnboardLearner(
-                policy, mission, federation=background, checkpoint=args.checkpoint
+                policy,
+                mission,
+                federation=background,
+                checkpoint=args.checkpoint,
+                rounds="episode" if args.control == "stdio" else "update",
             )
             if background is not None and args.model is None and not _resumed(args):
                 _start_from_global(learner, background)

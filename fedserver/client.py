@@ -56,6 +56,9 @@ log = logging.getLogger("fedserver.client")
 
 _MAX_MODEL_BYTES = 256 * 1024 * 1024
 
+FAST_POLL_S = 0.1
+"""How often ``BackgroundClient.wait_for_model`` asks for the global model, seconds."""
+
 
 class FedClientError(Exception):
     """Base of the client's errors."""
@@ -362,6 +365,7 @@ class BackgroundClient:
         self._newest: GlobalModel | None = None
         self._delivered: GlobalModel | None = None
         self._stop = False
+        self._fast_until = 0.0  # polls every FAST_POLL_S until then (``wait_for_model``)
         self.receipts: list[UploadReceipt] = []
         self.errors: list[str] = []
         self.dropped = 0
@@ -401,6 +405,24 @@ class BackgroundClient:
                 return None
             self._delivered = model
             return model
+
+    def wait_for_model(self, newer_than: int, timeout: float) -> GlobalModel | None:
+        """Block up to ``timeout`` s for a global model newer than version ``newer_than``
+        (polling every ``FAST_POLL_S`` meanwhile, after any queued upload is sent); it, or
+        None. ``latest`` will not return it again."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            self._fast_until = deadline
+            self._cond.notify()
+            while self._newest is None or self._newest.version <= newer_than:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop:
+                    self._fast_until = 0.0
+                    return None
+                self._cond.wait(left)
+            self._fast_until = 0.0
+            self._delivered = self._newest
+            return self._newest
 
     def _send(
         self, arrays: NamedArrays, base: int, experience: float, round_id: int | None
@@ -447,8 +469,9 @@ class BackgroundClient:
                 job, self._pending = self._pending, None
             if job is not None:
                 self._send(*job)
-            if time.monotonic() >= next_poll:
-                next_poll = time.monotonic() + self.poll_s
+            if time.monotonic() >= next_poll or time.monotonic() < self._fast_until:
+                fast = time.monotonic() < self._fast_until
+                next_poll = time.monotonic() + (FAST_POLL_S if fast else self.poll_s)
                 try:
                     fetched = self.client.fetch_model(known=self._newest)
                 except FedClientError as err:
@@ -458,3 +481,4 @@ class BackgroundClient:
                     with self._cond:
                         if self._newest is None or fetched.version > self._newest.version:
                             self._newest = fetched
+                            self._cond.notify_all()

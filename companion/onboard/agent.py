@@ -56,7 +56,13 @@ from companion.onboard.learner import OnboardLearner
 from companion.onboard.link import MAV, CommandRefused, LinkError, Telemetry, VehicleLink
 from companion.onboard.search import LiveBaseline, LiveSearch, arrival_level, live_detection_level
 from companion.onboard.swarm_link import SwarmLink
-from companion.onboard.tally import EpisodeTally, jsonable, percentile
+from companion.onboard.tally import (
+    EpisodeTally,
+    jsonable,
+    percentile,
+    setpoint_jitter_ms,
+    setpoint_rate,
+)
 from companion.onboard.vehicle_state import latest_reason
 from companion.onboard.virtual_gas import VirtualGas
 from missions import Mission
@@ -224,6 +230,8 @@ class Agent:
             self._release()
         if end_reason in ("arrived", "time_limit", "stopped"):
             self._finish()
+        with self._shared.lock:
+            sent = list(self._shared.sent_wall)
         summary = {
             "reached_source": reached_at is not None,
             "seconds_to_source": reached_at,
@@ -233,28 +241,16 @@ class Agent:
             "landed": self.landed,
             "max_fence_excursion_m": round(self.max_excursion, 3),
             "interventions": dict(self.interventions),
-            "setpoint_rate_hz": round(self._setpoint_rate(), 2),
+            "setpoint_rate_hz": round(setpoint_rate(sent, self.link.speedup), 2),
             "decision_latency_ms_p50": percentile(self._decision_lag_ms, 50),
             "decision_latency_ms_p99": percentile(self._decision_lag_ms, 99),
-            "setpoint_jitter_ms_p99": self._jitter_ms(),
+            "setpoint_jitter_ms_p99": setpoint_jitter_ms(
+                sent, self.opt.setpoint_rate_hz * self.link.speedup
+            ),
             "flavour": self.link.flavour,
             "episode": self.tally.row(),
-            "learning": None
-            if self.learner is None
-            else {
-                "updates": self.learner.updates,
-                "update_ms_p50": percentile(self.learner.update_ms, 50),
-                "uploads": self.learner.uploads,
-                "globals_adopted": self.learner.globals_adopted,
-                "global_version": self.learner.global_version,
-            },
-            "swarm": None
-            if self.swarm is None
-            else {
-                "peers_heard": len(self.swarm.peers_heard),
-                "positions_received": self.swarm.received,
-                "positions_sent": self.swarm.sent,
-            },
+            "learning": None if self.learner is None else self.learner.summary(),
+            "swarm": None if self.swarm is None else self.swarm.summary(),
             "search": None if self.search is None else self.search.summary(),
             "final_position_enu": None
             if self.link.telemetry().pos_enu is None
@@ -438,10 +434,10 @@ class Agent:
                     return self._seconds(arrived_ms, start_ms), "arrived"
                 continue
             if elapsed_s >= opt.time_limit_s:
+                self._last_outcome(tel, elapsed_s)
                 return None, "time_limit"
             gas_age = self._gas_age_s(tel)
-            tel_age = link.vehicle_seconds_since(tel.received_wall)
-            if tel_age > safety.stale_s or gas_age > safety.stale_s:
+            if self._tel_age_s(tel) > safety.stale_s or gas_age > safety.stale_s:
                 self._intervene("stale_telemetry", f"gas {gas_age:.1f} s old")
                 self._command(np.zeros(3))
                 continue
@@ -479,7 +475,19 @@ class Agent:
                 mode=tel.mode,
             )
 
-    def _learn(self, state: np.ndarray, readings: LiveReadings, arrived: bool) -> None:
+    def _last_outcome(self, tel: Telemetry, elapsed_s: float) -> None:
+        """At the time limit: the last move's reward from the readings it led to (offline
+        pays every move flown), and the learner's trajectory cut off there."""
+        stale = self.mission.safety.stale_s
+        if self._move is None or max(self._gas_age_s(tel), self._tel_age_s(tel)) > stale:
+            return
+        readings = self._readings(tel)
+        state, arrived = self.observe(readings, tel, elapsed_s)
+        self._learn(state, readings, arrived, cut=True)
+
+    def _learn(
+        self, state: np.ndarray, readings: LiveReadings, arrived: bool, cut: bool = False
+    ) -> None:
         """On-board learning: the last move's reward and ``state``, then updates taken in."""
         if self._move is not None:
             r, collided = self.move_reward(self._move, readings)
@@ -487,7 +495,9 @@ class Agent:
             if collided:
                 self._intervene("collision", "ranging clearance within the UAV's radius")
             if self.learner is not None and self.learner.pending:
-                self.learner.next_state(state, reward=r, collided=collided, arrived=arrived)
+                self.learner.next_state(
+                    state, reward=r, collided=collided, arrived=arrived, cut=cut
+                )
         self._move = None
         if self.learner is None:
             return
@@ -660,6 +670,9 @@ class Agent:
             nearest_clearance=np.array([clearance]),
         )
 
+    def _tel_age_s(self, tel: Telemetry) -> float:
+        return self.link.vehicle_seconds_since(tel.received_wall)
+
     def _gas_age_s(self, tel: Telemetry) -> float:
         if self.virtual_gas is not None:
             return 0.0  # sampled at the reported position, which has its own staleness check
@@ -760,22 +773,6 @@ class Agent:
             return
         up = tel.relative_alt if tel.landed_state == MAV.MAV_LANDED_STATE_IN_AIR else None
         self.max_excursion = max(self.max_excursion, self.fence.excursion(tel.pos_enu[:2], up))
-
-    def _jitter_ms(self) -> float | None:
-        """p99 of |interval - target| between setpoints, wall ms."""
-        with self._shared.lock:
-            sent = np.array(self._shared.sent_wall)
-        if sent.size < 3:
-            return None
-        target = 1.0 / (self.opt.setpoint_rate_hz * self.link.speedup)
-        return round(float(np.percentile(np.abs(np.diff(sent) - target), 99)) * 1e3, 3)
-
-    def _setpoint_rate(self) -> float:
-        with self._shared.lock:
-            sent = list(self._shared.sent_wall)
-        if len(sent) < 2:
-            return 0.0
-        return (len(sent) - 1) / ((sent[-1] - sent[0]) * self.link.speedup)
 
     # -- records ----------------------------------------------------------------------
 

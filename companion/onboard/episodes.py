@@ -7,7 +7,8 @@ The protocol is JSON lines. On stdin: ``{"episode": K}`` flies episode K (a fres
 search at once with a landing and then the program. On stdout: ``{"event": "control",
 "ready": true}`` when the companion takes commands, every event of the flight log as it
 happens (``decision`` carries the position, the mean gas reading, the score so far and
-the mode), and after each episode ``{"event": "episode_done", "episode": K, ...}`` with
+the mode), and after each episode (and its federation round, when one is due:
+``OnboardLearner.end_episode``) ``{"event": "episode_done", "episode": K, ...}`` with
 its score, arrival, steps, collisions, final position, the bytes the federation client moved
 and the uploads the server acknowledged, then ``{"event": "model", "version": V}``.
 """
@@ -96,6 +97,8 @@ def fly_episodes(
         commands.running(agent)
         summary = agent.run()
         commands.running(None)
+        if learner is not None and not commands.stopped.is_set():
+            learner.end_episode(episode)  # the round, when one is due
         flown += 1
         last = summary
         client = None if background is None else background.client

@@ -8,8 +8,19 @@ update used to run on a thread of this interpreter and stalled the setpoint stre
 to 0.22 s through the GIL (issue 11 item 6); in another process no setpoint waits for it.
 
 ``poll`` (called by the control loop between decisions) copies the updated weights in
-from shared memory when the learner has answered, hands them to the federation client (in
-the background; never blocking), and adopts a newer global model when one has come down.
+from shared memory when the learner has answered and adopts a newer global model when one
+has come down. When the weights go to the server depends on ``rounds``:
+
+- ``"update"`` (one long flight, ``companion fly --learn``): after every update, in the
+  background, never blocking the loop;
+- ``"episode"`` (many sorties, ``companion swarm``): at the end of every
+  ``federation.round_period``-th episode (``end_episode``), with every update of those
+  episodes in, as the offline trainer federates. The companion then waits (up to the
+  round's deadline, on a synchronous server) for the round's global model and flies the
+  next episode on it, as offline. Uploading after each update instead lost work: a
+  synchronous round takes one upload per UAV, so a second update in the round was
+  answered as a duplicate and overwritten by the global model, and an update running
+  when the global model came was dropped.
 A learner process that raises or dies is logged and restarted from the flying weights (its
 optimiser state is lost), ``max_restarts`` times; after that the flight goes on without
 learning. Nothing here raises into the control loop.
@@ -21,6 +32,7 @@ import logging
 import math
 import threading
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -29,6 +41,7 @@ from companion.core.policy import ActorCritic
 from companion.core.ppo import PPOConfig, RolloutBuffer
 from companion.core.step import arrival_value, learner_rewards
 from companion.onboard.learner_process import LearnerFailed, LearnerProcess
+from companion.onboard.tally import percentile
 from fedserver.client import BackgroundClient
 from fedserver.weights import NamedArrays
 from missions import Mission
@@ -53,6 +66,7 @@ class OnboardLearner:
         checkpoint: Path | None = None,
         seed: int = 0,
         max_restarts: int = 3,
+        rounds: Literal["update", "episode"] = "update",
     ) -> None:
         if policy.n_agents != 1:
             raise ValueError("the on-board learner flies one model")
@@ -68,6 +82,7 @@ class OnboardLearner:
         self.federation = federation
         self.checkpoint = checkpoint
         self.max_restarts = max_restarts
+        self.rounds = rounds
         self.global_version = 0
         self.updates = 0
         self.update_ms: list[float] = []
@@ -122,17 +137,25 @@ class OnboardLearner:
         return self._last is not None
 
     def next_state(
-        self, state: np.ndarray, *, reward: float, collided: bool, arrived: bool
+        self,
+        state: np.ndarray,
+        *,
+        reward: float,
+        collided: bool,
+        arrived: bool,
+        cut: bool = False,
     ) -> None:
         """The state after the last recorded decision and that decision's Algorithm 2
         reward (collision penalty included: ``companion.core.perception.reward``, as offline);
         stores the transition, paid the arrived state's value when it arrived
-        (``companion.core.step.learner_rewards``, as offline)."""
+        (``companion.core.step.learner_rewards``, as offline). ``cut``: the episode's time
+        limit ended the trajectory at ``state``, whose value is bootstrapped (as offline)."""
         if self._last is None:
             return
         s, a, logp, v, learnable = self._last
         self._last = None
-        done = collided or arrived
+        terminal = collided or arrived
+        done = terminal or cut
         r = float(learner_rewards(np.array([reward]), np.array([arrived]), self._arrival_value)[0])
         self._buffer.add(
             s,
@@ -142,6 +165,7 @@ class OnboardLearner:
             np.array([r], dtype=np.float32),
             np.array([done]),
             np.array([learnable]),
+            np.array([self.value(state) if cut and not terminal else 0.0]),
         )
         self._experience += int(learnable)
         if not self._buffer.full:
@@ -192,14 +216,67 @@ class OnboardLearner:
             return
         with self._lock:
             self._proc.take_weights()
-        if self.federation is not None:
-            self.federation.submit(
-                self.policy.get_weights(0),
-                base_version=self.global_version,
-                experience=float(max(1, self._experience)),
+        if self.rounds == "update":
+            self._upload()
+
+    def _upload(self) -> None:
+        """The flying weights to the server (in the background), weighted by the learnable
+        steps since the last upload. In a round with no update of its own a UAV still sends
+        its weights, as offline, so that a synchronous round is never left waiting."""
+        if self.federation is None:
+            return
+        self.federation.submit(
+            self.policy.get_weights(0),
+            base_version=self.global_version,
+            experience=float(max(1, self._experience)),
+        )
+        self._experience = 0
+        self.uploads += 1
+
+    def end_episode(self, episode: int) -> None:
+        """``rounds="episode"``, after episode ``episode`` (0-based): the decision left
+        without a next state is dropped, a running update is waited for and taken in, and
+        when a round is due (every ``federation.round_period`` episodes) the weights go up
+        and, on a synchronous server, the round's global model is waited for up to the
+        round's deadline and adopted; the next episode flies on it."""
+        self._last = None
+        if self._proc is not None and self._out:
+            try:
+                answer = self._proc.reply(CLOSE_TIMEOUT_S)
+                if answer is None:
+                    raise LearnerFailed(
+                        f"the learner process (pid {self._proc.pid}) did not answer in "
+                        f"{CLOSE_TIMEOUT_S:.0f} s"
+                    )
+                self._adopt_update(*answer)
+            except LearnerFailed as err:
+                self._failed(err)
+        fed = self.mission.federation
+        if self.federation is None or (episode + 1) % fed.round_period:
+            return
+        self._upload()
+        if fed.server.mode != "sync":
+            return
+        model = self.federation.wait_for_model(self.global_version, fed.server.round_deadline_s)
+        if model is None:
+            log.warning(
+                "no global model newer than version %d within the round's deadline (%g s); "
+                "flying on the local model",
+                self.global_version,
+                fed.server.round_deadline_s,
             )
-            self._experience = 0
-            self.uploads += 1
+            return
+        self.adopt_global(model.arrays, model.version)
+
+    def summary(self) -> dict[str, Any]:
+        """The flight summary's ``learning`` part."""
+        return {
+            "updates": self.updates,
+            "update_ms_p50": percentile(self.update_ms, 50),
+            "uploads": self.uploads,
+            "globals_adopted": self.globals_adopted,
+            "global_version": self.global_version,
+        }
 
     def take_diagnostics(self) -> list[dict[str, float | None]]:
         """The updates taken in since the last call, one record each for the flight log:

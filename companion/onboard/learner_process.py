@@ -67,7 +67,16 @@ NICENESS = 10
 the companion computer's work) gets a core first, and an update waits (see results.md)."""
 PARENT_CHECK_S = 0.5
 """How often the child checks that its parent is still alive (s)."""
-_ROLLOUT = ("obs", "actions", "logprobs", "values", "rewards", "dones", "valid")
+_ROLLOUT = (
+    "obs",
+    "actions",
+    "logprobs",
+    "values",
+    "rewards",
+    "dones",
+    "valid",
+    "truncation_values",
+)
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 """Where this ``companion`` was imported from: the child imports the same code (first on
 its path, ahead of the working directory that ``-c`` and ``-m`` would put there)."""
@@ -319,11 +328,11 @@ def serve(conn: Connection, block: Any) -> None:
         elif message[0] == "update":
             _, n, last_value = message
             t0 = time.perf_counter()
-            obs, actions, logprobs, values, rewards, dones, valid = (
+            obs, actions, logprobs, values, rewards, dones, valid, cut = (
                 views[name][:n] for name in _ROLLOUT
             )
             adv, ret = compute_gae(
-                rewards, values, dones, np.array([last_value]), cfg.gamma, cfg.gae_lambda
+                rewards, values, dones, np.array([last_value]), cfg.gamma, cfg.gae_lambda, cut
             )
             diagnostics = ppo.update(
                 per_model_batch(obs, actions, logprobs, values, adv, ret, valid)

@@ -163,6 +163,14 @@ class SwarmLink:
         with self._lock:
             return sorted(self._heard)
 
+    def summary(self) -> dict[str, int]:
+        """The flight summary's ``swarm`` part."""
+        return {
+            "peers_heard": len(self.peers_heard),
+            "positions_received": self.received,
+            "positions_sent": self.sent,
+        }
+
     def close(self) -> None:
         self._stop.set()
         for thread in self._threads:

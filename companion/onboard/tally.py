@@ -53,6 +53,21 @@ def percentile(values: list[float], q: float) -> float | None:
     return None if not values else round(float(np.percentile(values, q)), 4)
 
 
+def setpoint_rate(sent_wall: list[float], speedup: float) -> float:
+    """Setpoints per vehicle second, from their wall send times."""
+    if len(sent_wall) < 2:
+        return 0.0
+    return (len(sent_wall) - 1) / ((sent_wall[-1] - sent_wall[0]) * speedup)
+
+
+def setpoint_jitter_ms(sent_wall: list[float], wall_rate_hz: float) -> float | None:
+    """p99 of |interval - target| between setpoints sent at wall times ``sent_wall``, ms."""
+    if len(sent_wall) < 3:
+        return None
+    deviation = np.abs(np.diff(np.array(sent_wall)) - 1.0 / wall_rate_hz)
+    return round(float(np.percentile(deviation, 99)) * 1e3, 3)
+
+
 def jsonable(value: Any) -> Any:
     """``json.dumps``'s default for the flight log: arrays and numpy scalars as numbers."""
     if isinstance(value, np.ndarray):

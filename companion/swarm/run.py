@@ -215,6 +215,8 @@ class SwarmRun:
         if self.sim is not None:
             self.sim.stop(5.0)
         if self.server is not None:
+            if self.server.proc.poll() is None:  # its last counts, for the summary
+                self.state.poll_server(self.server.url, self._token(1), self.server_restarts)
             self.server.stop()
         if self._page is not None:
             self._page.stop()

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,9 +22,12 @@ import pytest
 import torch
 
 from companion.core.policy import ActorCritic
+from companion.core.ppo import PPO, PPOConfig, RolloutBuffer
 from companion.core.step import make_policy, perception_config
-from companion.core.weights import load_checkpoint
+from companion.core.weights import load_checkpoint, save_checkpoint
 from companion.onboard.learner import OnboardLearner
+from fedserver.client import BackgroundClient, FedClient
+from fedserver.local import LocalServer
 from fedserver.weights import NamedArrays
 from missions import Mission, load_mission
 
@@ -252,3 +256,96 @@ def test_the_learner_exits_when_its_parent_is_killed() -> None:
         time.sleep(0.05)
 
     assert not _running(child)
+
+
+def test_a_trajectory_cut_by_the_time_limit_bootstraps_its_value_in_the_learner_process(
+    mission: Mission, learners: list[OnboardLearner]
+) -> None:
+    """The learner process runs the offline update on exactly the stored batch, the
+    time limit's bootstrap included: the same PPO step in this process gives the same
+    weights (the child ignored the cut before, and learned a different step)."""
+    policy = _policy(mission)
+    reference = _policy(mission)
+    learner = OnboardLearner(policy, mission, seed=0)
+    learners.append(learner)
+    rng = np.random.default_rng(9)
+    d = policy.obs_dim
+    states = rng.normal(size=(HORIZON + 1, 1, d)).astype(np.float32)
+    rewards = rng.normal(size=HORIZON)
+    cut_at = 2
+    buffer = RolloutBuffer(HORIZON, 1, d)
+    for t in range(HORIZON):
+        action, logp, value = int(rng.integers(27)), float(-rng.random() - 3), float(rng.normal())
+        learner.record(states[t], action, logp, value, True)
+        cut = t == cut_at
+        learner.next_state(
+            states[t + 1], reward=float(rewards[t]), collided=False, arrived=False, cut=cut
+        )
+        bootstrap = reference.values(states[t + 1]) if cut else None
+        buffer.add(
+            states[t],
+            np.array([action]),
+            np.array([logp], dtype=np.float32),
+            np.array([value], dtype=np.float32),
+            np.array([rewards[t]], dtype=np.float32),
+            np.array([cut]),
+            np.array([True]),
+            bootstrap,
+        )
+    _poll_until(learner, lambda: learner.updates == 1)
+    cfg = PPOConfig.from_learning(mission.learning)
+    PPO(reference, cfg, seed=0).update(buffer.batch(reference.values(states[-1]), cfg))
+
+    assert _distance(policy.get_weights(0), reference.get_weights(0)) < 1e-6
+    assert _distance(policy.get_weights(0), _policy(mission).get_weights(0)) > 1e-4
+
+
+def test_episode_rounds_upload_once_per_episode_and_fly_the_rounds_global_model(
+    mission: Mission, tmp_path: Path, learners: list[OnboardLearner]
+) -> None:
+    """``rounds="episode"`` (companion swarm): no upload after an update, one per UAV at
+    the end of the episode with every update of it in, and the next episode starts from
+    the round's model: the experience-weighted mean of the two UAVs' weights."""
+    initial = _policy(mission)
+    init_path = tmp_path / "init.safetensors"
+    save_checkpoint(init_path, initial.get_weights(0), mission, initial.obs_dim)
+    server = LocalServer(tmp_path / "fed", mission="quick", init_model=init_path, clients=2).start()
+    backgrounds: list[BackgroundClient] = []
+    try:
+        uavs = []
+        for i in (1, 2):
+            bg = BackgroundClient(FedClient(server.url, f"uav{i}"))
+            backgrounds.append(bg)
+            learner = OnboardLearner(_policy(mission), mission, federation=bg, rounds="episode")
+            learners.append(learner)
+            learner.adopt_global(initial.get_weights(0), 0)
+            uavs.append(learner)
+        one, two = uavs
+        _fly(one, HORIZON, np.random.default_rng(11))  # two updates: 10 steps
+        _poll_until(one, lambda: one.updates == 1)
+        _fly(one, HORIZON, np.random.default_rng(12))
+        _poll_until(one, lambda: one.updates == 2)
+        _fly(two, HORIZON, np.random.default_rng(13))  # one update: 5 steps
+        _poll_until(two, lambda: two.updates == 1)
+        flown = [u.policy.get_weights(0) for u in uavs]
+        time.sleep(1.5)  # a background client would have sent an upload by now
+        uploads_during = [u.uploads for u in uavs] + [len(bg.receipts) for bg in backgrounds]
+
+        first = threading.Thread(target=one.end_episode, args=(0,))
+        first.start()  # waits for the round, which waits for uav2
+        time.sleep(0.5)
+        waiting = first.is_alive() and one.global_version == 0
+        two.end_episode(0)
+        first.join(WAIT_S)
+    finally:
+        for bg in backgrounds:
+            bg.close()
+        server.stop()
+
+    assert uploads_during == [0, 0, 0, 0]
+    assert waiting
+    assert [u.global_version for u in uavs] == [1, 1] and [u.uploads for u in uavs] == [1, 1]
+    mean = {k: (10 * flown[0][k] + 5 * flown[1][k]) / 15 for k in flown[0]}
+    for u in uavs:
+        assert _distance(u.policy.get_weights(0), mean) < 1e-5
+    assert _distance(flown[0], flown[1]) > 1e-4
