@@ -46,6 +46,17 @@ TOUCHDOWN_SPEED = 0.1
 """... once the ground has stopped its descent (vertical speed under this, m/s)."""
 HOLD_GAIN = 1.0
 """Position-hold and position-target gain: commanded m/s per metre of error."""
+MOTION_FLOORS = {
+    "WPNAV_ACCEL": 50.0,
+    "WPNAV_ACCEL_Z": 50.0,
+    "PILOT_ACCEL_Z": 50.0,
+    "PSC_JERK_XY": 1.0,
+    "PSC_JERK_Z": 1.0,
+}
+"""The lowest motion limits flown (cm/s², m/s³): ArduCopter sanity-checks its
+accelerations at WPNAV_ACCELERATION_MIN (50 cm/s², AC_WPNav.h); the jerks at the low end of
+PSC_JERK_*'s documented range. A PARAM_SET below (0, negative) is stored and confirmed, as
+on the autopilot, and flown at the floor."""
 ARRIVED_TOLERANCE = 0.1
 """Takeoff altitude reached within this many metres."""
 
@@ -206,8 +217,8 @@ class Guidance(VehicleState):
         out = np.zeros(3)
         distance = float(np.hypot(error[0], error[1]))
         accel_xy, accel_z = self._accel_xy, self._accel_z
-        gain_xy = min(HOLD_GAIN, share * self.param("PSC_JERK_XY") / accel_xy)
-        gain_z = min(HOLD_GAIN, share * self.param("PSC_JERK_Z") / accel_z)
+        gain_xy = min(HOLD_GAIN, share * self._motion("PSC_JERK_XY") / accel_xy)
+        gain_z = min(HOLD_GAIN, share * self._motion("PSC_JERK_Z") / accel_z)
         if distance > 0:
             speed = _sqrt_controller(distance, gain_xy, share * accel_xy)
             out[:2] = error[:2] * min(speed, horizontal) / distance
@@ -217,13 +228,17 @@ class Guidance(VehicleState):
 
     @property
     def _accel_xy(self) -> float:
-        return min(self.param("WPNAV_ACCEL") / 100.0, self.config.max_accel)
+        return min(self._motion("WPNAV_ACCEL") / 100.0, self.config.max_accel)
 
     @property
     def _accel_z(self) -> float:
         # The pilot's modes climb and sink at PILOT_ACCEL_Z, the autopilot's at WPNAV_ACCEL_Z.
         name = "PILOT_ACCEL_Z" if self.mode.pilot else "WPNAV_ACCEL_Z"
-        return min(self.param(name) / 100.0, self.config.max_accel)
+        return min(self._motion(name) / 100.0, self.config.max_accel)
+
+    def _motion(self, name: str) -> float:
+        """A motion limit as flown: the parameter, at least its ``MOTION_FLOORS`` value."""
+        return max(float(self.param(name)), MOTION_FLOORS[name])
 
     def _lagged(self, target_enu: FloatArray) -> FloatArray:
         """The target of RESPONSE_LAG_S ago: ArduCopter's setpoint-to-motion latency."""
@@ -244,7 +259,7 @@ class Guidance(VehicleState):
             return target_enu.copy()
         velocity = self._command_enu.copy()
         accel = self._command_acc_enu.copy()
-        jerk_xy, jerk_z = self.param("PSC_JERK_XY"), self.param("PSC_JERK_Z")
+        jerk_xy, jerk_z = self._motion("PSC_JERK_XY"), self._motion("PSC_JERK_Z")
         accel_xy, accel_z = self._accel_xy, self._accel_z
         error = target_enu[:2] - velocity[:2]
         size = float(np.hypot(*error))

@@ -519,3 +519,29 @@ def test_ardupilot_shapes_its_velocity_command_to_its_acceleration_and_jerk() ->
     assert max(rates) <= 2.5 + 1e-6  # ... flown at WPNAV_ACCEL at most, ...
     assert np.all(np.diff(rates) / 0.02 <= 5.0 + 1e-6)  # ... and PSC_JERK_XY
     assert commands[-1] == pytest.approx(2.0, abs=0.05)
+
+
+def test_ardupilot_flies_zeroed_motion_limits_at_its_sanity_floors() -> None:
+    """A PARAM_SET of 0 to an acceleration or jerk limit is stored and confirmed, as the
+    autopilot does, and flown at ArduCopter's floor (WPNAV_ACCELERATION_MIN, 50 cm/s²):
+    before, the motion model divided by it and the vehicle's loop died."""
+    bench = Bench("ardupilot")
+    for name in ("WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_JERK_XY", "PSC_JERK_Z"):
+        bench.send(bench.gcs.param_set_encode(1, 1, name.encode(), 0.0, mav.MAV_PARAM_TYPE_REAL32))
+    confirmed = {
+        m.param_id: m.param_value for m in bench.ap.outbox(0.0) if m.get_type() == "PARAM_VALUE"
+    }
+    fly_up(bench)
+    bench.velocity_ned(2.0, 0.0, 0.0)
+    commands = []
+    for _ in range(400):
+        bench.run(0.02)
+        commands.append(bench.ap.velocity_command_enu[1])
+        bench.velocity_ned(2.0, 0.0, 0.0)
+
+    assert confirmed == dict.fromkeys(
+        ("WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_JERK_XY", "PSC_JERK_Z"), 0.0
+    )
+    rates = np.diff(commands) / 0.02
+    assert 0.4 < max(rates) <= 0.5 + 1e-6  # 50 cm/s²
+    assert commands[-1] > 1.0
