@@ -240,15 +240,9 @@ class OnboardLearner:
         and, on a synchronous server, the round's global model is waited for up to the
         round's deadline and adopted; the next episode flies on it."""
         self._last = None
-        if self._proc is not None and self._out:
+        if self._proc is not None:
             try:
-                answer = self._proc.reply(CLOSE_TIMEOUT_S)
-                if answer is None:
-                    raise LearnerFailed(
-                        f"the learner process (pid {self._proc.pid}) did not answer in "
-                        f"{CLOSE_TIMEOUT_S:.0f} s"
-                    )
-                self._adopt_update(*answer)
+                self._take_running_update(self._proc)
             except LearnerFailed as err:
                 self._failed(err)
         fed = self.mission.federation
@@ -306,14 +300,7 @@ class OnboardLearner:
         if proc is None:
             return
         try:
-            if self._out:
-                answer = proc.reply(CLOSE_TIMEOUT_S)
-                if answer is None:
-                    raise LearnerFailed(
-                        f"the learner process (pid {proc.pid}) did not answer in "
-                        f"{CLOSE_TIMEOUT_S:.0f} s; its last update is lost"
-                    )
-                self._adopt_update(*answer)
+            self._take_running_update(proc)
         except LearnerFailed as err:
             self.failures += 1
             self.error = str(err)
@@ -321,6 +308,19 @@ class OnboardLearner:
         self._proc = None
         self._out = False
         proc.stop()  # after any checkpoint write and load it was sent
+
+    def _take_running_update(self, proc: LearnerProcess) -> None:
+        """Wait (up to ``CLOSE_TIMEOUT_S``) for the update with the learner process, if
+        any, and take it in; ``LearnerFailed`` when it does not answer."""
+        if not self._out:
+            return
+        answer = proc.reply(CLOSE_TIMEOUT_S)
+        if answer is None:
+            raise LearnerFailed(
+                f"the learner process (pid {proc.pid}) did not answer in "
+                f"{CLOSE_TIMEOUT_S:.0f} s; its last update is lost"
+            )
+        self._adopt_update(*answer)
 
     def _failed(self, err: LearnerFailed) -> None:
         """Log a failed learner process; start a fresh one or stop learning."""

@@ -504,15 +504,21 @@ def test_ardupilot_interval_zero_goes_back_to_the_stream_parameter_rate() -> Non
     assert 19 <= fast <= 21 and 3 <= back <= 5
 
 
+def north_commands(bench: Bench, speed: float, ticks: int) -> list[float]:
+    """Ask for ``speed`` m/s north every 0.02 s; the velocity commanded after each tick."""
+    bench.velocity_ned(speed, 0.0, 0.0)
+    commands = []
+    for _ in range(ticks):
+        bench.run(0.02)
+        commands.append(float(bench.ap.velocity_command_enu[1]))
+        bench.velocity_ned(speed, 0.0, 0.0)
+    return commands
+
+
 def test_ardupilot_shapes_its_velocity_command_to_its_acceleration_and_jerk() -> None:
     bench = Bench("ardupilot")
     fly_up(bench)
-    bench.velocity_ned(2.0, 0.0, 0.0)
-    commands = []
-    for _ in range(150):
-        bench.run(0.02)
-        commands.append(bench.ap.velocity_command_enu[1])
-        bench.velocity_ned(2.0, 0.0, 0.0)
+    commands = north_commands(bench, 2.0, 150)
 
     rates = np.diff(commands) / 0.02
     assert bench.ap.velocity_setpoint_enu[1] == 2.0  # asked at once, ...
@@ -532,12 +538,7 @@ def test_ardupilot_flies_zeroed_motion_limits_at_its_sanity_floors() -> None:
         m.param_id: m.param_value for m in bench.ap.outbox(0.0) if m.get_type() == "PARAM_VALUE"
     }
     fly_up(bench)
-    bench.velocity_ned(2.0, 0.0, 0.0)
-    commands = []
-    for _ in range(400):
-        bench.run(0.02)
-        commands.append(bench.ap.velocity_command_enu[1])
-        bench.velocity_ned(2.0, 0.0, 0.0)
+    commands = north_commands(bench, 2.0, 400)
 
     assert confirmed == dict.fromkeys(
         ("WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_JERK_XY", "PSC_JERK_Z"), 0.0
