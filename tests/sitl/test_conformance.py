@@ -141,9 +141,13 @@ def sitl(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
         pytest.skip(why_not)
     targets = SitlTargets(tmp_path_factory.mktemp("conformance"))
     try:
-        yield run_target(targets.start, SPEEDUP)
+        runs = run_target(targets.start, SPEEDUP)
     finally:
+        # Stopped once its runs are recorded: the speedup tests below start their own SITL
+        # on the same ports, and found this one still listening there when the module ran
+        # as a whole (it never accepted their ARM).
         targets.stop()
+    yield runs
 
 
 # --------------------------------------------------------------------- the checks
