@@ -327,6 +327,11 @@ class Episode(_Section):
     keeps the next ones out of it (docs/perception.md)."""
     peer_arrival_radius: PositiveFloat = 4.0
     """Metres from a peer's arrival within which the swarm's arrival test applies."""
+    arrival_likelihood: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    """The likelihood arrival test (intermittent plume only; 0, the default, turns it
+    off): a UAV also declares arrival when the posterior probability that the source lies
+    within 0.9 th_succ of it, from the hits of its last 30 readings, reaches this
+    (companion.core.likelihood_arrival, docs/perception.md)."""
     end_on_collision: bool = True
     """A UAV that collides is out for the rest of the episode (crashed)."""
 
@@ -543,6 +548,11 @@ class Mission(_Section):
                     f"area (east {e0}..{e1}, north {n0}..{n1})"
                 )
         self._check_swarm_fits()
+        if self.episode.arrival_likelihood and self.world.plume.model != "intermittent":
+            raise ValueError(
+                "episode.arrival_likelihood: the likelihood arrival test needs "
+                f"world.plume.model intermittent (its Poisson hits), not {self.world.plume.model}"
+            )
         if self.episode.speed > self.safety.max_speed:
             raise ValueError(
                 f"episode.speed: {self.episode.speed} exceeds safety.max_speed "

@@ -18,6 +18,7 @@ import numpy as np
 
 from companion.core.actions import STAY, velocity_setpoints
 from companion.core.belief import TrackedBelief, tracked_belief
+from companion.core.likelihood_arrival import likelihood_arrival
 from companion.core.memory import SearchMemory, search_features
 from companion.core.perception import (
     PerceptionConfig,
@@ -91,6 +92,9 @@ class Flight:
         if self.cfg.state == "belief":
             self.belief = tracked_belief(self.mission, self.cfg)
             self.belief.reset(n)
+        self.likelihood = likelihood_arrival(self.mission, self.cfg.arrival_concentration)
+        if self.likelihood is not None:
+            self.likelihood.reset(n)
         self._note_reached()
         self._declare()
         return self._state()
@@ -189,6 +193,10 @@ class Flight:
             test = self._within()
         else:
             test = onboard_arrived(self.readings.gas, self.cfg) | self._peer_arrived()
+            if self.likelihood is not None:
+                r = self.readings
+                inputs = SearchInputs(r.gas, r.positions, r.wind, self.time_s, self.live)
+                test |= self.likelihood.update(inputs)
         newly = test & ~self.declared & ~self.crashed
         self.declared |= newly
         self.declared_true[newly] = self._within()[newly]

@@ -48,6 +48,7 @@ import torch
 from companion.core.actions import N_ACTIONS, velocity_setpoints
 from companion.core.belief import tracked_belief
 from companion.core.geofence import Geofence
+from companion.core.likelihood_arrival import likelihood_arrival
 from companion.core.perception import build_state, onboard_arrived, peer_arrived, reward
 from companion.core.safety import clear_column
 from companion.core.step import gradient_actions, intended_actions, perception_config, safe_actions
@@ -180,11 +181,13 @@ class Agent:
         arrival = arrival_level(mission)
         self.cfg = perception_config(mission, arrival, live_detection_level(mission, arrival))
         self.search: LiveSearch | None = None
-        if self.cfg.n_memory or (swarm is not None and self.cfg.peer_arrival_fraction):
+        likely = likelihood_arrival(mission, arrival)
+        if self.cfg.n_memory or (swarm and self.cfg.peer_arrival_fraction) or likely:
             # Also without a memory state: the shared detections feed the swarm's arrival.
-            stale = mission.safety.stale_s
             belief = tracked_belief(mission, self.cfg) if self.cfg.state == "belief" else None
-            self.search = LiveSearch(self.cfg, swarm, link.vehicle_seconds_since, stale, belief)
+            self.search = LiveSearch(
+                self.cfg, swarm, link.vehicle_seconds_since, mission.safety.stale_s, belief, likely
+            )
         self.baseline = None if baseline is None else LiveBaseline(baseline, mission, self.cfg)
         self.fence = Geofence.from_mission(mission, options.setpoint_rate_hz)
         self._gen = torch.Generator().manual_seed(seed)
@@ -585,12 +588,12 @@ class Agent:
                 extra = self.search.features(readings.gas, tel, t_s)
             else:
                 self.search.take_in(readings.gas, tel, t_s)
+            if not arrived and self.search.likely_arrived:
+                arrived, self.arrived_by = True, "likelihood"
             if not arrived and tel.pos_enu is not None:
                 points = self.search.peer_arrivals()
-                here = tel.pos_enu[None, :]
-                if peer_arrived(readings.gas, here, points, self.cfg)[0]:
-                    arrived = True
-                    self.arrived_by = "peer"
+                if peer_arrived(readings.gas, tel.pos_enu[None, :], points, self.cfg)[0]:
+                    arrived, self.arrived_by = True, "peer"
                     self._event("peer_arrival", peers=len(points))
         if arrived and self.arrived_by is None:
             self.arrived_by = "reading"

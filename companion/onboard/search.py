@@ -17,6 +17,7 @@ from collections.abc import Callable
 import numpy as np
 
 from companion.core.belief import TrackedBelief
+from companion.core.likelihood_arrival import LikelihoodArrival
 from companion.core.memory import SearchMemory, search_features
 from companion.core.perception import PerceptionConfig
 from companion.core.search_policies import SearchInputs, make_search_policy
@@ -75,15 +76,22 @@ class LiveSearch:
         vehicle_seconds_since: Callable[[float], float],
         wind_stale_s: float,
         belief: TrackedBelief | None = None,
+        likelihood: LikelihoodArrival | None = None,
     ) -> None:
         """``vehicle_seconds_since``: the vehicle link's clock (wall monotonic time ->
         vehicle seconds since it); a wind estimate older than ``wind_stale_s`` vehicle
         seconds reads as unknown. ``belief``: the belief state's source belief (its
-        summary follows the 13 memory features)."""
+        summary follows the 13 memory features). ``likelihood``: the likelihood arrival
+        test (``episode.arrival_likelihood``), fed the same readings."""
         self.cfg = cfg
         self.belief = belief
         if belief is not None:
             belief.reset(1)
+        self.likelihood = likelihood
+        self.likely_arrived = False
+        """The likelihood arrival test fired on the latest readings."""
+        if likelihood is not None:
+            likelihood.reset(1)
         self.swarm = swarm
         self._since = vehicle_seconds_since
         self.wind_stale_s = wind_stale_s
@@ -102,8 +110,10 @@ class LiveSearch:
     def reset(self) -> None:
         """A new search: nothing remembered."""
         self.memory = SearchMemory(1, self.cfg.detection_level)
-        if self.belief is not None:
-            self.belief.reset(1)
+        for part in (self.belief, self.likelihood):
+            if part is not None:
+                part.reset(1)
+        self.likely_arrived = False
         self._best_wall = -np.inf
         self.first_detection_s = self.first_peer_detection_s = None
         self.peer_detections_used = 0
@@ -125,10 +135,12 @@ class LiveSearch:
         if tel.wind is not None and self._since(tel.wind_wall) <= self.wind_stale_s:
             self._wind = tel.wind[None, :]
             self.last_wind = tel.wind.copy()
+        known = np.array([tel.pos_enu is not None])
+        inputs = SearchInputs(np.asarray(gas, dtype=np.float64), pos, self._wind, t_s, known)
         if self.belief is not None:
-            known = np.array([tel.pos_enu is not None])
-            inputs = SearchInputs(np.asarray(gas, dtype=np.float64), pos, self._wind, t_s, known)
             self.belief.update(inputs)
+        if self.likelihood is not None:
+            self.likely_arrived = bool(self.likelihood.update(inputs)[0])
 
     def features(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> np.ndarray:
         """(1, 13) features (with the belief, (1, 20)) after taking in the (1, k) readings

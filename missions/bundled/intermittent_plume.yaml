@@ -32,6 +32,10 @@ sensors:
 episode:
   max_steps: 150
   peer_arrival_fraction: 0.9  # the swarm's arrival test (docs/perception.md)
+  # The likelihood arrival test: declared where the hits place the source within 0.9 th_succ
+  # with probability 0.9. The concentration test alone misses most UAVs that come within
+  # th_succ across the wind or below the source (docs/perception.md).
+  arrival_likelihood: 0.9
 # Beyond the paper (docs/perception.md): the belief state (the search state's wind, memory
 # of detections and the swarm's shared ones, and a summary of the UAV's belief over where
 # the source is), the progress reward, and training's arrival by the on-board test.

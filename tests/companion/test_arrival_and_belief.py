@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import time
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from companion.core.belief import tracked_belief
+from companion.core.likelihood_arrival import LikelihoodArrival
 from companion.core.memory import N_BELIEF_FEATURES, N_SEARCH_FEATURES, SearchMemory
 from companion.core.search_policies import SearchInputs
 from companion.core.step import perception_config
 from companion.offline.flight import Flight
+from companion.onboard.agent import Agent, FlyOptions, LiveReadings
+from companion.onboard.link import MavlinkLink, Telemetry
 from missions import Mission, load_mission, mission_from_dict
 from sim_vehicle import Swarm
+from swarm_common.plume import arrival_concentration, make_plume
 
 
 def quiet(name: str, **episode: object) -> Mission:
@@ -135,3 +142,172 @@ def test_the_belief_skips_uavs_that_are_not_live() -> None:
 
     np.testing.assert_array_equal(belief.grid.probability, before)  # 0 not live, 1 no fix
     assert np.allclose(before[1], before[1][0])  # still uniform
+
+
+# -- the likelihood arrival test (episode.arrival_likelihood) ------------------------------
+
+
+IDLE = Telemetry(
+    received_wall=0.0,
+    time_boot_ms=0,
+    pos_enu=None,
+    vel_enu=np.zeros(3),
+    relative_alt=None,
+    home_set=True,
+    home_amsl=None,
+    armed=True,
+    custom_mode=4,
+    mode="GUIDED",
+    landed_state=2,
+    battery_remaining=None,
+    heartbeat_wall=0.0,
+    gas=None,
+    gas_time_usec=None,
+    nearest_offset=np.zeros(3),
+    nearest_clearance=20.0,
+    neighbours=np.zeros((0, 3)),
+    neighbour_velocities=np.zeros((0, 3)),
+)
+"""A flying vehicle's telemetry, its position, readings and wind filled in per test."""
+
+
+def hits_along(path: np.ndarray, seed: int = 0) -> tuple[list[bool], int]:
+    """Fly (steps, 3) offsets from the source of the quiet intermittent mission through its
+    likelihood test, the readings sampled from the real plume model; what fired, step by
+    step, and how many readings reached the test's gate (those it ran on)."""
+    mission = quiet("intermittent_plume")
+    source = np.array([0.0, 0.0, mission.world.sources[0].height])
+    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
+    offsets = perception_config(mission, 1.0).sensor_offsets
+    level = arrival_concentration(plume, source, 0.9 * mission.episode.success_threshold)
+    test = LikelihoodArrival(mission, level)
+    test.reset(1)
+    rng = np.random.default_rng(seed)
+    wind = np.array([[*mission.world.plume.wind, 0.0]])
+    fired, gated = [], 0
+    for t, offset in enumerate(path):
+        here = source + offset
+        gas = plume.sample(here + offsets, rng)[None, :]
+        inputs = SearchInputs(gas, here[None, :], wind, float(t), np.ones(1, dtype=bool))
+        fired.append(bool(test.update(inputs)[0]))
+        gated += int(gas.mean() >= test.gate)
+    return fired, gated
+
+
+def test_the_likelihood_test_declares_a_uav_that_circles_the_source_across_the_wind() -> None:
+    """Two metres across the wind and one below the source, where one reading reaches the
+    concentration test's level with probability 0.004, the hits a UAV counts circling
+    there place the source beside it."""
+    angles = np.linspace(0.0, 2 * np.pi, 30)
+    path = np.column_stack([1.0 * np.cos(angles), 2.0 + 1.0 * np.sin(angles), -np.ones(30)])
+    fired, _ = hits_along(path)
+
+    assert any(fired)
+    first = path[fired.index(True)]
+    assert np.linalg.norm(first) <= 3.0
+
+
+def test_the_likelihood_test_stays_quiet_in_the_plume_far_downwind() -> None:
+    """Ten to fourteen metres downwind, inside the plume, where hits come often enough
+    to run the test: the source is placed upwind, away from the UAV."""
+    rng = np.random.default_rng(3)
+    path = np.column_stack([rng.uniform(10.0, 14.0, 60), rng.uniform(-1.0, 1.0, 60), np.zeros(60)])
+    fired, gated = hits_along(path, seed=4)
+
+    assert not any(fired)
+    assert gated >= 5  # it ran: the readings reached its gate that often
+
+
+def test_the_likelihood_test_of_a_swarm_is_each_uavs_own() -> None:
+    """Offline the flight runs one test for the swarm; a live companion runs its own for
+    its UAV: the same readings give the same verdicts."""
+    angles = np.linspace(0.0, 2 * np.pi, 25)
+    near = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(25)])
+    far = near + np.array([12.0, 0.0, 0.0])
+    mission = quiet("intermittent_plume")
+    source = np.array([0.0, 0.0, mission.world.sources[0].height])
+    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
+    offsets = perception_config(mission, 1.0).sensor_offsets
+    level = arrival_concentration(plume, source, 2.7)
+    swarm_test, alone = (
+        LikelihoodArrival(mission, level),
+        [LikelihoodArrival(mission, level) for _ in range(2)],
+    )
+    swarm_test.reset(2)
+    for t in alone:
+        t.reset(1)
+    rng = np.random.default_rng(5)
+    wind = np.tile([*mission.world.plume.wind, 0.0], (2, 1))
+    together, apart = [], []
+    for t in range(25):
+        here = source + np.stack([near[t], far[t]])
+        gas = np.stack([plume.sample(h + offsets, rng) for h in here])
+        together.append(
+            swarm_test.update(SearchInputs(gas, here, wind, float(t), np.ones(2, bool)))
+        )
+        apart.append(
+            [
+                bool(
+                    a.update(
+                        SearchInputs(
+                            gas[i : i + 1],
+                            here[i : i + 1],
+                            wind[i : i + 1],
+                            float(t),
+                            np.ones(1, bool),
+                        )
+                    )[0]
+                )
+                for i, a in enumerate(alone)
+            ]
+        )
+
+    assert np.array_equal(np.array(together), np.array(apart))
+    assert np.array(together)[:, 0].any()
+
+
+def test_the_likelihood_test_is_refused_for_a_plume_without_hits() -> None:
+    with pytest.raises(ValueError, match=r"episode\.arrival_likelihood"):
+        load_mission("wind_plume", {"episode.arrival_likelihood": 0.9})
+
+
+def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_does() -> None:
+    """The live agent (``Agent.observe``, its ``LiveSearch``) and the offline test, fed the
+    same readings along the same circle beside the source: the same verdict at the same
+    reading, told as ``arrived_by: likelihood``."""
+    level_mission = quiet("intermittent_plume")
+    source = np.array([0.0, 0.0, level_mission.world.sources[0].height])
+    plume = make_plume(level_mission.world.plume, source[None, :], np.ones(1))
+    level = arrival_concentration(plume, source, 2.7)
+    mission = quiet("intermittent_plume", arrival_concentration=level)
+    offsets = perception_config(mission, 1.0).sensor_offsets
+    angles = np.linspace(0.0, 2 * np.pi, 30)
+    path = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(30)])
+    rng = np.random.default_rng(2)
+    wind = np.array([*mission.world.plume.wind, 0.0])
+    offline = LikelihoodArrival(mission, level)
+    offline.reset(1)
+    link = MavlinkLink("udpin:127.0.0.1:0", mission)  # a real link, never connected
+    try:
+        agent = Agent(link, mission, FlyOptions(decision_period_s=1.0))
+        assert agent.search is not None
+        agent.search.reset()
+        verdicts = []
+        for t, offset in enumerate(path):
+            here = source + offset
+            gas = plume.sample(here + offsets, rng)
+            tel = replace(IDLE, pos_enu=here, gas=gas, wind=wind, wind_wall=time.monotonic())
+            live = LiveReadings(gas[None, :], np.zeros((1, 3)), np.full(1, 20.0))
+            _, arrived = agent.observe(live, tel, float(t))
+            inputs = SearchInputs(
+                gas[None, :], here[None, :], wind[None, :], float(t), np.ones(1, bool)
+            )
+            verdicts.append((arrived, bool(offline.update(inputs)[0])))
+            if arrived:
+                break
+    finally:
+        link.close()
+
+    assert verdicts[-1] == (True, True)
+    assert all(a == b for a, b in verdicts)
+    assert agent.arrived_by == "likelihood"

@@ -1,0 +1,129 @@
+"""The likelihood arrival test (``episode.arrival_likelihood``), for the intermittent plume.
+
+In an intermittent plume the concentration test (``perception.onboard_arrived``) fires in
+a small, lopsided volume: its level is the plume's highest mean concentration at 0.9
+th_succ from the source, which lies downwind, and the mean falls fast across the wind,
+above, below and upwind. With the defaults (docs/plume.md) one reading reaches the level
+with probability 0.48 at 2.7 m downwind but 0.004 at 2 m across the wind or below the
+source, so most UAVs that come within th_succ are never declared.
+
+This test asks instead where the source is, given what the UAV counted. It keeps the
+UAV's last ``WINDOW`` readings: where each was taken and how many hits the sensors
+counted in it (a reading of the intermittent model is hits / (hit_rate · sample_time) per
+sensor). Once the mean reading reaches ``GATE`` of the arrival level, it evaluates the
+Poisson likelihood of those counts for every candidate source on a local grid (``CELL``
+metres, ``HALF_WIDTH`` around the UAV horizontally and ``HALF_HEIGHT`` vertically). The
+model is the plume's own mean (Vergassola et al. 2007), in the UAV's smoothed wind
+estimate, with a flat prior over the grid. The UAV is declared arrived when the posterior
+mass within 0.9 th_succ of it reaches the mission's probability.
+
+The flat local prior makes it a test of "the source is here rather than a few metres
+away". A source far outside the grid puts its mass on the grid's edge, not near the UAV.
+
+Measured on the intermittent checkpoint (belief state) and 30 unseen maps, greedy:
+success rose from 36% to 57% at probability 0.9 (51% at 0.8, 49% at 0.7), the share of
+UAVs declared from 38% to 59%, and 92% of the declared were truly within th_succ (91%
+with the concentration test alone). A 0.5 m grid over 60 readings, run from a tenth of
+the level, did no better (48% at 0.7) at six times the cost.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import logsumexp
+
+from companion.core.search_policies import SearchInputs, WindTracker
+from missions import Mission
+from swarm_common.plume import ARRIVAL_RADIUS_FRACTION
+
+__all__ = ["LikelihoodArrival", "likelihood_arrival"]
+
+WINDOW = 30
+"""Readings kept per UAV (decisions; 30 s at the default period)."""
+GATE = 0.3
+"""The test runs once a mean reading reaches this share of the arrival level."""
+CELL = 1.0
+"""Grid spacing of the candidate sources, metres."""
+HALF_WIDTH = 6.0
+"""Horizontal half-width of the grid around the UAV, metres."""
+HALF_HEIGHT = 4.0
+"""Vertical half-height of the grid around the UAV, metres."""
+WIND_TAU_S = 8.0
+"""Smoothing of the wind estimate, seconds (as the belief state's)."""
+_MIN_DISTANCE = 0.1
+"""Metres: the model's 1/d is held finite at the source."""
+
+
+class LikelihoodArrival:
+    """Each of n UAVs' recent hits, and the test on them."""
+
+    def __init__(self, mission: Mission, arrival_concentration: float) -> None:
+        plume = mission.world.plume
+        if plume.model != "intermittent":
+            raise ValueError(
+                "episode.arrival_likelihood: the test needs world.plume.model intermittent, "
+                f"got {plume.model}"
+            )
+        self.probability = mission.episode.arrival_likelihood
+        if not self.probability > 0:
+            raise ValueError("episode.arrival_likelihood: 0 turns the likelihood test off")
+        self.per_hit = plume.hit_rate * plume.sample_time_s
+        self.diffusivity = plume.diffusivity
+        self.lifetime = plume.lifetime_s
+        self.gate = GATE * arrival_concentration
+        horizontal = np.arange(-HALF_WIDTH, HALF_WIDTH + 1e-9, CELL)
+        vertical = np.arange(-HALF_HEIGHT, HALF_HEIGHT + 1e-9, CELL)
+        grid = np.meshgrid(horizontal, horizontal, vertical, indexing="ij")
+        self.grid = np.stack(grid, axis=-1).reshape(-1, 3)
+        radius = ARRIVAL_RADIUS_FRACTION * mission.episode.success_threshold
+        self.near = np.linalg.norm(self.grid, axis=1) <= radius
+        self.wind = WindTracker(np.asarray(plume.wind, dtype=np.float64), WIND_TAU_S)
+        self.reset(0)
+
+    def reset(self, n: int) -> None:
+        """A new episode for n UAVs: nothing counted."""
+        self.wind.reset(n)
+        self._positions = np.full((n, WINDOW, 3), np.nan)
+        self._hits = np.zeros((n, WINDOW))
+        self._next = np.zeros(n, dtype=np.int64)
+
+    def update(self, obs: SearchInputs) -> np.ndarray:
+        """Take in the live UAVs' readings; (n,) bool: the test fired for that UAV now."""
+        winds = self.wind.update(obs)
+        gas = np.asarray(obs.gas, dtype=np.float64)
+        positions = np.asarray(obs.positions, dtype=np.float64)
+        live = np.asarray(obs.live, dtype=bool) & np.isfinite(positions).all(axis=1)
+        fired = np.zeros(len(live), dtype=bool)
+        for i in np.flatnonzero(live):
+            slot = self._next[i] % WINDOW
+            self._positions[i, slot] = positions[i]
+            self._hits[i, slot] = max(0.0, round(float(gas[i].sum()) * self.per_hit))
+            self._next[i] += 1
+            if gas[i].mean() >= self.gate:
+                mass = self.mass_near(int(i), positions[i], winds[i], gas.shape[1])
+                fired[i] = mass >= self.probability
+        return fired
+
+    def mass_near(self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int) -> float:
+        """The posterior probability that the source lies within 0.9 th_succ of ``here``,
+        from UAV ``row``'s kept readings."""
+        kept = np.isfinite(self._positions[row, :, 0])
+        taken, hits = self._positions[row, kept], self._hits[row, kept]
+        sources = here[None, :] + self.grid
+        rel = taken[:, None, :] - sources[None, :, :]  # (readings, cells, 3)
+        distance = np.maximum(np.linalg.norm(rel, axis=2), _MIN_DISTANCE)
+        d, speed = self.diffusivity, float(np.hypot(*wind))
+        decay = np.sqrt(d * self.lifetime / (1.0 + speed * speed * self.lifetime / (4.0 * d)))
+        exponent = rel[..., :2] @ wind / (2.0 * d) - distance / decay
+        rate = np.exp(exponent) / (4.0 * np.pi * d * distance) * self.per_hit * sensors
+        rate = np.maximum(rate, 1e-12)
+        log_like = (hits[:, None] * np.log(rate) - rate).sum(axis=0)
+        posterior = log_like - logsumexp(log_like)
+        return float(np.exp(logsumexp(posterior[self.near])))
+
+
+def likelihood_arrival(mission: Mission, arrival_concentration: float) -> LikelihoodArrival | None:
+    """The mission's likelihood test, or None where it is off (``arrival_likelihood`` 0)."""
+    if not mission.episode.arrival_likelihood:
+        return None
+    return LikelihoodArrival(mission, arrival_concentration)
