@@ -180,9 +180,14 @@ def events(log: Path, kind: str) -> list[dict[str, object]]:
     ]
 
 
+KILL_RUN = ("--episodes", "3", "--no-page", "--set", "federation.server.round_deadline_s=5")
+"""The fault run: a round whose companion died closes at a 5 s deadline (quorum 1), not the
+mission's 30 s: the live companions wait for each round's model."""
+
+
 def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = swarm(out, "--episodes", "3", "--no-page")
+    proc = swarm(out, *KILL_RUN)
     err = Stderr(proc)
     try:
         wait_rows(out, 2, proc)  # episode 0 is in
@@ -218,6 +223,6 @@ def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: 
     for client, count in acked.items():
         assert ledger[client] >= count, (client, ledger, acked)
     # The same command again resumes after the last whole episode and ends the run.
-    proc = swarm(out, "--episodes", "3", "--no-page")
+    proc = swarm(out, *KILL_RUN)
     assert proc.wait(240) == 0, proc.stderr.read() if proc.stderr else ""
     check_results(out, 3)

@@ -72,7 +72,15 @@ def assert_reached_and_landed(sitl: ArduSitl) -> np.ndarray:
     return track
 
 
-@pytest.mark.parametrize("link", ["pymavlink", "mavsdk"])
+@pytest.mark.parametrize(
+    "link",
+    [
+        "pymavlink",
+        # 20 s; by default MAVSDK flies sim_vehicle (tests/companion/test_fly_mavsdk.py) and
+        # the SITL is flown through pymavlink here.
+        pytest.param("mavsdk", marks=pytest.mark.slow),
+    ],
+)
 def test_a_cold_sitl_is_flown_to_the_source_and_landed(
     link: str, sitls: Callable[..., ArduSitl], tmp_path: Path
 ) -> None:
