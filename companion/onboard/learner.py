@@ -234,8 +234,8 @@ class OnboardLearner:
         self.uploads += 1
 
     def end_episode(self, episode: int) -> None:
-        """``rounds="episode"``, after episode ``episode`` (0-based): the decision left
-        without a next state is dropped, a running update is waited for and taken in, and
+        """After episode ``episode`` (0-based): the decision left without a next state is
+        dropped and a running update is waited for and taken in. With ``rounds="episode"``,
         when a round is due (every ``federation.round_period`` episodes) the weights go up
         and, on a synchronous server, the round's global model is waited for up to the
         round's deadline and adopted; the next episode flies on it."""
@@ -246,8 +246,8 @@ class OnboardLearner:
             except LearnerFailed as err:
                 self._failed(err)
         fed = self.mission.federation
-        if self.federation is None or (episode + 1) % fed.round_period:
-            return
+        if self.rounds != "episode" or self.federation is None or (episode + 1) % fed.round_period:
+            return  # ("update": the updates went up as they came)
         self._upload()
         if fed.server.mode != "sync":
             return
