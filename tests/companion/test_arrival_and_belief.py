@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from telemetryhelpers import FLYING
 
 from companion.core.belief import tracked_belief
 from companion.core.likelihood_arrival import LikelihoodArrival
@@ -15,7 +16,7 @@ from companion.core.search_policies import SearchInputs
 from companion.core.step import perception_config
 from companion.offline.flight import Flight
 from companion.onboard.agent import Agent, FlyOptions, LiveReadings
-from companion.onboard.link import MavlinkLink, Telemetry
+from companion.onboard.link import MavlinkLink
 from missions import Mission, load_mission, mission_from_dict
 from sim_vehicle import Swarm
 from swarm_common.plume import arrival_concentration, make_plume
@@ -147,30 +148,6 @@ def test_the_belief_skips_uavs_that_are_not_live() -> None:
 # -- the likelihood arrival test (episode.arrival_likelihood) ------------------------------
 
 
-IDLE = Telemetry(
-    received_wall=0.0,
-    time_boot_ms=0,
-    pos_enu=None,
-    vel_enu=np.zeros(3),
-    relative_alt=None,
-    home_set=True,
-    home_amsl=None,
-    armed=True,
-    custom_mode=4,
-    mode="GUIDED",
-    landed_state=2,
-    battery_remaining=None,
-    heartbeat_wall=0.0,
-    gas=None,
-    gas_time_usec=None,
-    nearest_offset=np.zeros(3),
-    nearest_clearance=20.0,
-    neighbours=np.zeros((0, 3)),
-    neighbour_velocities=np.zeros((0, 3)),
-)
-"""A flying vehicle's telemetry, its position, readings and wind filled in per test."""
-
-
 def hits_along(path: np.ndarray, seed: int = 0) -> tuple[list[bool], int]:
     """Fly (steps, 3) offsets from the source of the quiet intermittent mission through its
     likelihood test, the readings sampled from the real plume model; what fired, step by
@@ -234,8 +211,8 @@ def test_the_likelihood_test_of_a_swarm_is_each_uavs_own() -> None:
         [LikelihoodArrival(mission, level) for _ in range(2)],
     )
     swarm_test.reset(2)
-    for t in alone:
-        t.reset(1)
+    for own in alone:
+        own.reset(1)
     rng = np.random.default_rng(5)
     wind = np.tile([*mission.world.plume.wind, 0.0], (2, 1))
     together, apart = [], []
@@ -296,7 +273,7 @@ def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_do
         for t, offset in enumerate(path):
             here = source + offset
             gas = plume.sample(here + offsets, rng)
-            tel = replace(IDLE, pos_enu=here, gas=gas, wind=wind, wind_wall=time.monotonic())
+            tel = replace(FLYING, pos_enu=here, gas=gas, wind=wind, wind_wall=time.monotonic())
             live = LiveReadings(gas[None, :], np.zeros((1, 3)), np.full(1, 20.0))
             _, arrived = agent.observe(live, tel, float(t))
             inputs = SearchInputs(

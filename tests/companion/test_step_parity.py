@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
+from telemetryhelpers import FLYING
 
 from companion.core.actions import STAY, velocity_setpoints
 from companion.core.step import arrival_value, gradient_actions, learner_rewards, safe_actions
@@ -108,22 +109,11 @@ def telemetry(step: Recorded, k: int, speed: float) -> Telemetry:
     (the crashed ones are out), each moving at the velocity of the move it is on."""
     others = [j for j in range(step.positions.shape[0]) if j != k and not step.crashed[j]]
     moves = velocity_setpoints(step.intended[others], speed) if others else np.zeros((0, 3))
-    return Telemetry(
-        received_wall=0.0,
-        time_boot_ms=0,
+    return replace(
+        FLYING,
         pos_enu=step.positions[k],
         vel_enu=step.velocities[k],
-        relative_alt=None,
-        home_set=True,
-        home_amsl=None,
-        armed=True,
-        custom_mode=4,
-        mode="GUIDED",
-        landed_state=2,
-        battery_remaining=None,
-        heartbeat_wall=0.0,
         gas=step.gas[k],
-        gas_time_usec=None,
         nearest_offset=step.nearest_offset[k],
         nearest_clearance=float(step.nearest_clearance[k]),
         neighbours=step.positions[others].reshape(-1, 3),
