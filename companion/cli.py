@@ -636,38 +636,25 @@ def _fly_with(
 
             virtual = VirtualGas(mission, np.random.default_rng(0))
         progress = _ProgressLine()
-        if args.control == "stdio":
-            return fly_episodes(
+
+        def agent(log: Any) -> Agent:
+            return Agent(
                 link,
-                lambda log: Agent(
-                    link,
-                    mission,
-                    options,
-                    policy=policy,
-                    baseline=_baseline(args),
-                    learner=learner,
-                    virtual_gas=virtual,
-                    log_file=log,
-                    progress=progress,
-                    swarm=swarm,
-                ),
-                learner,
-                background,
+                mission,
+                options,
+                policy=policy,
+                baseline=_baseline(args),
+                learner=learner,
+                virtual_gas=virtual,
+                log_file=log,
+                progress=progress,
+                swarm=swarm,
             )
-        agent = Agent(
-            link,
-            mission,
-            options,
-            policy=policy,
-            baseline=_baseline(args),
-            learner=learner,
-            virtual_gas=virtual,
-            log_file=args.log,
-            progress=progress,
-            swarm=swarm,
-        )
+
+        if args.control == "stdio":
+            return fly_episodes(link, agent, learner, background)
         try:
-            return _run_resumable(agent)
+            return _run_resumable(agent(args.log))
         finally:
             progress.finish()
     finally:

@@ -484,9 +484,10 @@ class Agent:
         stale = self.mission.safety.stale_s
         if self._move is None or max(self._gas_age_s(tel), self._tel_age_s(tel)) > stale:
             return
-        readings = self._readings(tel)
+        by, readings = self.arrived_by, self._readings(tel)
         state, arrived = self.observe(readings, tel, elapsed_s)
         self._learn(state, readings, arrived, cut=True)
+        self.arrived_by = by  # the search is over: its last readings declare nothing
 
     def _learn(
         self, state: np.ndarray, readings: LiveReadings, arrived: bool, cut: bool = False
