@@ -469,9 +469,10 @@ class BackgroundClient:
                 job, self._pending = self._pending, None
             if job is not None:
                 self._send(*job)
-            if time.monotonic() >= next_poll or time.monotonic() < self._fast_until:
-                fast = time.monotonic() < self._fast_until
-                next_poll = time.monotonic() + (FAST_POLL_S if fast else self.poll_s)
+            now = time.monotonic()
+            fast = now < self._fast_until
+            if fast or now >= next_poll:
+                next_poll = now + (FAST_POLL_S if fast else self.poll_s)
                 try:
                     fetched = self.client.fetch_model(known=self._newest)
                 except FedClientError as err:

@@ -135,6 +135,8 @@ class LiveSearch:
         if tel.wind is not None and self._since(tel.wind_wall) <= self.wind_stale_s:
             self._wind = tel.wind[None, :]
             self.last_wind = tel.wind.copy()
+        if self.belief is None and self.likelihood is None:
+            return
         known = np.array([tel.pos_enu is not None])
         inputs = SearchInputs(np.asarray(gas, dtype=np.float64), pos, self._wind, t_s, known)
         if self.belief is not None:
