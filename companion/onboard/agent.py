@@ -74,6 +74,9 @@ log = logging.getLogger("companion.onboard.agent")
 
 EndAction = Literal["land", "rtl", "hold"]
 
+CONTROL_MODE_RETRY_S = 5.0
+"""Vehicle seconds a "not now" refusal of GUIDED / OFFBOARD after takeoff is retried."""
+
 
 @dataclass(frozen=True)
 class FlyOptions:
@@ -317,16 +320,20 @@ class Agent:
         if self._progress is not None:
             self._progress(text)
 
-    def _until_accepted(self, what: str, send: Callable[[], None]) -> None:
+    def _until_accepted(
+        self, what: str, send: Callable[[], None], deadline: float | None = None
+    ) -> None:
         """``send`` a command until the autopilot accepts it: a "not now" refusal (FAILED,
         TEMPORARILY_REJECTED) is retried every ``arm_retry_period_s`` with the autopilot's
-        reason shown, until the ready deadline; any other refusal raises at once."""
+        reason shown, until ``deadline`` (monotonic; the ready deadline by default); any
+        other refusal raises at once."""
+        deadline = self._ready_deadline if deadline is None else deadline
         while True:
             try:
                 send()
                 return
             except CommandRefused as err:
-                if not err.retryable or time.monotonic() > self._ready_deadline:
+                if not err.retryable or time.monotonic() > deadline:
                     reason = latest_reason(self.link.telemetry().statustext)
                     raise LinkError(f"{what}: {err}" + (f" ({reason})" if reason else "")) from err
                 reason = latest_reason(self.link.telemetry().statustext)
@@ -373,12 +380,30 @@ class Agent:
         self._streamer.start()
         if switch:
             if link.flavour == "px4":
-                time.sleep(max(0.3, 0.5 / link.speedup))
-            link.set_mode(link.control_mode)
+                self._wait_for_stream()
+            # PX4 answers TEMPORARILY_REJECTED while it has not yet seen the stream (a busy
+            # companion or vehicle): retried for a few vehicle seconds, as MAVSDK does.
+            deadline = time.monotonic() + max(2.0, CONTROL_MODE_RETRY_S / link.speedup)
+            self._until_accepted("control mode", lambda: link.set_mode(link.control_mode), deadline)
         link.wait_until("control mode", link.in_control_mode, vehicle_s=5.0)
         with self._shared.lock:
             self._shared.in_control = True
         self._event("in_control", mode=link.telemetry().mode)
+
+    def _wait_for_stream(self) -> None:
+        """Until the setpoint stream has flowed for half a vehicle second (0.3 s wall at
+        least) and sent a few setpoints: PX4 admits OFFBOARD only once it sees them."""
+        link = self.link
+        with self._shared.lock:
+            before = len(self._shared.sent_wall)
+        start = time.monotonic()
+        least, most = max(0.3, 0.5 / link.speedup), 5.0
+        while time.monotonic() - start < most:
+            with self._shared.lock:
+                sent = len(self._shared.sent_wall) - before
+            if time.monotonic() - start >= least and sent >= 3:
+                return
+            time.sleep(0.02)
 
     def request_stop(self) -> None:
         """End the search now and land (from any thread; ``companion swarm``'s Ctrl-C)."""

@@ -297,6 +297,48 @@ def test_link_loss_stops_commanding(sim: Sim) -> None:
     assert agent._shared.sent_wall[-1] - lost < 3.0 / SPEEDUP + 1.0
 
 
+class LateStreamLink(MavlinkLink):
+    """A lossy link whose setpoints are lost for the stream's first ``lost_s`` vehicle
+    seconds (a busy companion or radio): PX4 refuses OFFBOARD until it sees them."""
+
+    def __init__(self, *args: Any, lost_s: float, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.lost_s = lost_s
+        self.first: float | None = None
+        self.lost = 0
+
+    def send_velocity_enu(self, vel_enu: np.ndarray) -> None:
+        self.first = time.monotonic() if self.first is None else self.first
+        if self.vehicle_seconds_since(self.first) < self.lost_s:
+            self.lost += 1
+            return
+        super().send_velocity_enu(vel_enu)
+
+
+def test_px4_refusing_offboard_until_it_sees_the_stream_is_retried_not_fatal() -> None:
+    sim = Sim("px4")
+    link = LateStreamLink(sim.url(), sim.mission, lost_s=2.5)
+    options = FlyOptions(
+        decision_period_s=sim.mission.episode.decision_period,
+        takeoff_altitude=sim.mission.swarm.start_altitude,
+        time_limit_s=6.0,
+        end="hold",
+    )
+    agent = Agent(link, sim.mission, options, policy=Leaver(0))
+    try:
+        summary = agent.run()
+    finally:
+        link.close()
+        sim.server.stop()
+
+    assert link.lost >= 3  # the first setpoints never reached the vehicle
+    texts = " ".join(link.telemetry().statustext)
+    assert "Offboard is currently not available" in texts  # so the first switch was refused
+    assert summary["end_reason"] == "time_limit", summary
+    assert summary["interventions"].get("link_error", 0) == 0
+    assert [e["mode"] for e in agent.events if e["event"] == "in_control"] == ["OFFBOARD"]
+
+
 class NaNPolicy:
     def act(
         self, obs: np.ndarray, generator: torch.Generator, greedy: bool = False
