@@ -346,7 +346,10 @@ def stopping_bound(autopilot: Any, world_accel: float, physics_rate: float = 50.
     return v / physics_rate + v * a / jerk + v**2 / (2 * a) + 0.1
 
 
-@pytest.mark.parametrize(("flavour", "action_mode"), [("ardupilot", "RTL"), ("px4", "AUTO.LOITER")])
+@pytest.mark.parametrize(
+    ("flavour", "action_mode"),
+    [pytest.param("ardupilot", "RTL", marks=pytest.mark.slow), ("px4", "AUTO.LOITER")],
+)
 def test_a_killed_companion_s_vehicle_stops_at_the_autopilot_s_fence(
     flavour: str, action_mode: str, tmp_path: Path
 ) -> None:

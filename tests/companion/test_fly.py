@@ -410,7 +410,8 @@ def test_virtual_gas_flies_a_vehicle_that_has_no_gas_sensor(tmp_path: Path) -> N
     assert np.linalg.norm(arrived - virtual_source) <= mission.episode.success_threshold
 
 
-@pytest.mark.parametrize("key", ["right", "wrong", "none"])
+# A vehicle that signs refuses an unsigned companion too: -m slow (the wrong key is default).
+@pytest.mark.parametrize("key", ["right", "wrong", pytest.param("none", marks=pytest.mark.slow)])
 def test_message_signing_lets_only_the_right_key_fly(tmp_path: Path, key: str) -> None:
     secret = bytes(range(32))
     sim = Sim("ardupilot", signing_key=secret)
@@ -450,7 +451,9 @@ def test_low_battery_returns_to_launch(sim: Sim) -> None:
     assert sim.mode() in ("RTL", "AUTO.RTL")
 
 
-@pytest.mark.parametrize("heading", [(1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)])
+@pytest.mark.parametrize(
+    "heading", [(1.0, 1.0, 0.0), pytest.param((-1.0, 1.0, 0.0), marks=pytest.mark.slow)]
+)
 def test_a_polygon_area_is_fenced_by_its_edges_not_its_box(heading: tuple[float, ...]) -> None:
     from companion.core.actions import DIRECTIONS
 
@@ -475,6 +478,7 @@ def test_a_polygon_area_is_fenced_by_its_edges_not_its_box(heading: tuple[float,
     assert final[1] < 28.0 - 2.0 and abs(final[0]) < 28.0 - 2.0
 
 
+@pytest.mark.slow  # 10 s; by default the cold ArduCopter SITL flights (tests/sitl) wait so
 def test_waits_for_a_gps_fix_and_position_estimate_before_taking_control(tmp_path: Path) -> None:
     # Prepare: a vehicle that boots as a SITL does, with no fix for 4 and no position
     # estimate (no position, no home, arming refused) for 10 vehicle seconds (2 s wall).

@@ -175,6 +175,7 @@ def intermittent_server() -> Iterator[tuple[Any, PortPlan, int]]:
         yield sim, ports, swarm_base
 
 
+@pytest.mark.slow  # 12 s; the default run flies the search state live with its peers
 def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
     intermittent_server: Any, tmp_path: Path
 ) -> None:

@@ -108,20 +108,30 @@ def test_a_cold_sitl_is_flown_to_the_source_and_landed(
     assert float(gaps.max()) < 1.0, gaps.max()
 
 
-def test_errors_of_the_command_line_are_one_line(tmp_path: Path) -> None:
+def test_errors_of_the_command_line_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     """A URL of the other backend is bad input (exit 2); nobody listening is a vehicle that
-    could not be flown (exit 1); never a traceback."""
-    cases = [
-        (["--link", "mavsdk", "--connect", "tcp:127.0.0.1:5760"], 2, "not a MAVSDK URL"),
-        (["--connect", "tcpout://127.0.0.1:5760"], 2, "not a pymavlink URL"),
-        (["--connect", "tcp:127.0.0.1:9"], 1, "--connect tcp:127.0.0.1:9"),
-        (["--connect", "udpin:127.0.0.1:14999", "--ready-timeout", "1"], 1, "HEARTBEAT"),
+    could not be flown (exit 1); never a traceback. The bad URLs in-process, the vehicles
+    that are not there through the installed command."""
+    from companion.cli import main
+
+    usage = [
+        (["--link", "mavsdk", "--connect", "tcp:127.0.0.1:5760"], "not a MAVSDK URL"),
+        (["--connect", "tcpout://127.0.0.1:5760"], "not a pymavlink URL"),
     ]
-    for args, want_code, want_text in cases:
+    for args, want_text in usage:
+        assert main(["fly", "--mission", "quick", "--policy", "gradient", *args]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("companion: error: "), err
+        assert want_text in err, err
+    cases = [
+        (["--connect", "tcp:127.0.0.1:9"], "--connect tcp:127.0.0.1:9"),
+        (["--connect", "udpin:127.0.0.1:14999", "--ready-timeout", "1"], "HEARTBEAT"),
+    ]
+    for args, want_text in cases:
         cmd = [COMPANION, "fly", "--mission", "quick", "--policy", "gradient", *args]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
         lines = proc.stderr.strip().splitlines()
-        assert proc.returncode == want_code, (args, proc.stderr)
+        assert proc.returncode == 1, (args, proc.stderr)
         assert "Traceback" not in proc.stderr, proc.stderr
         assert want_text in proc.stderr, proc.stderr
         assert len([ln for ln in lines if "error" in ln]) == 1, proc.stderr
