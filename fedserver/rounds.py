@@ -442,6 +442,17 @@ class Coordinator:
         self._stack.clear()  # the rows are reused round after round
         self._round_uploads = []
 
+    def _deadline(self) -> float:
+        """When the open round closes if not every selected UAV has uploaded by then: its
+        ledger deadline (``round_deadline_s`` after it opened), or with ``round_deadline_from:
+        first_upload`` and an upload in, ``round_deadline_s`` after the first (restored with
+        the uploads after a restart, so the same)."""
+        assert self._round is not None
+        if self.settings.round_deadline_from == "first_upload" and self._round_uploads:
+            first = min(u.received for u in self._round_uploads)
+            return max(self._round.deadline, first + self.settings.round_deadline_s)
+        return self._round.deadline
+
     def tick(self, now: float) -> None:
         """Close a round whose deadline has passed (the app calls this a few times a second)."""
         with self._lock:
@@ -452,7 +463,7 @@ class Coordinator:
         rnd, uploads = self._round, self._stack
         assert rnd is not None and uploads is not None
         complete = set(rnd.selected) <= self._inbox_clients()
-        if not complete and now < rnd.deadline:
+        if not complete and now < self._deadline():
             return
         n = len(self._round_uploads)
         used = [u.seq for u in self._round_uploads]
@@ -555,8 +566,8 @@ class Coordinator:
                     "selected": list(rnd.selected),
                     "uploaded": sorted(self._inbox_clients(), key=self._index.__getitem__),
                     "opened": rnd.opened,
-                    "deadline": rnd.deadline,
-                    "deadline_in_s": max(0.0, rnd.deadline - now),
+                    "deadline": self._deadline(),
+                    "deadline_in_s": max(0.0, self._deadline() - now),
                     "quorum": self.settings.quorum,
                 }
             return out

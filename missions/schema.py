@@ -406,6 +406,12 @@ class FedServer(_Section):
     aggregate every ``async_buffer`` arriving updates, stale ones weighted down."""
     round_deadline_s: PositiveFloat = 30.0
     """Seconds a synchronous round waits for its selected UAVs."""
+    round_deadline_from: Literal["first_upload", "open"] = "first_upload"
+    """When the deadline of a round that has uploads starts: ``first_upload`` (a round
+    closes ``round_deadline_s`` after its first accepted upload, so the UAVs of one sortie
+    land in one round however long the sortie flew) or ``open`` (after the round opened).
+    A round with no upload closes, without a model, ``round_deadline_s`` after it opened
+    either way."""
     quorum: Annotated[int, Field(ge=1)] = 1
     """Uploads a round needs at its deadline to aggregate; fewer, and the round closes
     without a new model."""

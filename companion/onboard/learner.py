@@ -52,6 +52,8 @@ log = logging.getLogger("companion.onboard.learner")
 
 CLOSE_TIMEOUT_S = 120.0
 """How long ``close`` waits for a running update (s); one takes well under a second."""
+ROUND_WAIT_MARGIN_S = 2.0
+"""Seconds waited for a sync round's model beyond its deadline (the close, then the fetch)."""
 
 
 class OnboardLearner:
@@ -251,13 +253,16 @@ class OnboardLearner:
         self._upload()
         if fed.server.mode != "sync":
             return
-        model = self.federation.wait_for_model(self.global_version, fed.server.round_deadline_s)
+        # The round closes at the latest its deadline after its first upload (this one's,
+        # if it was first): waited for that long and a little more for the fetch.
+        wait_s = fed.server.round_deadline_s + ROUND_WAIT_MARGIN_S
+        model = self.federation.wait_for_model(self.global_version, wait_s)
         if model is None:
             log.warning(
                 "no global model newer than version %d within the round's deadline (%g s); "
                 "flying on the local model",
                 self.global_version,
-                fed.server.round_deadline_s,
+                wait_s,
             )
             return
         self.adopt_global(model.arrays, model.version)

@@ -43,7 +43,11 @@ class RoundState(_Body):
     selected: list[str]
     uploaded: list[str] | None = Field(None, description="Clients accepted so far (open round).")
     opened: float = Field(description="Unix time, seconds.")
-    deadline: float = Field(description="Unix time, seconds.")
+    deadline: float = Field(
+        description="Unix time, seconds: when the round closes unless every selected client "
+        "uploads first (an open round's counts from its first upload with "
+        "round_deadline_from first_upload; a closed round's is the one it opened with)."
+    )
     deadline_in_s: float | None = None
     quorum: int | None = None
     closed: float | None = None

@@ -81,6 +81,42 @@ def test_a_restart_after_the_deadline_closes_the_round_at_once(tmp_path: Path) -
     assert later.status(1010.0)["round"]["round_id"] == 1
 
 
+def test_a_round_waits_its_deadline_from_its_first_upload_so_a_long_sortie_is_one_round(
+    tmp_path: Path,
+) -> None:
+    # A sortie longer than the deadline: the round opened at 1000 (deadline 5 s), the first
+    # UAV uploads at 1012, the second at 1015, the third never.
+    coord = coordinator(tmp_path, **{"federation.server.round_deadline_s": 5.0})
+    coord.tick(1005.5)  # no upload: the round closes empty at its deadline, as before
+    assert coord.store.round(0).status == "failed"  # type: ignore[union-attr]
+    coord.offer(upload("uav1", 0.01, round_id=1), now=1012.0)
+    coord.tick(1015.0)
+    assert coord.status(1015.0)["round"]["deadline"] == 1017.0  # 5 s after the first upload
+    coord.offer(upload("uav2", 0.03, round_id=1), now=1015.0)
+    coord.tick(1016.9)
+    assert coord.version == 0  # both in, uav3 still awaited
+
+    restarted = coordinator(tmp_path, now=1016.95, **{"federation.server.round_deadline_s": 5.0})
+    assert restarted.status(1016.95)["round"]["deadline"] == 1017.0  # the same after a restart
+    restarted.tick(1017.1)
+
+    assert restarted.version == 1 and "2 of 3" in restarted.store.round(1).note  # type: ignore[union-attr]
+    expected = fedavg([(nudged(small_model(), a), 1.0) for a in (0.01, 0.03)])
+    np.testing.assert_array_equal(restarted.global_model["actor.bias"], expected["actor.bias"])
+
+
+def test_a_deadline_from_the_rounds_opening_splits_a_long_sortie(tmp_path: Path) -> None:
+    settings = {
+        "federation.server.round_deadline_s": 5.0,
+        "federation.server.round_deadline_from": "open",
+    }
+    coord = coordinator(tmp_path, **settings)  # type: ignore[arg-type]
+    coord.offer(upload("uav1", 0.01), now=1003.0)
+    coord.tick(1005.1)  # 5 s after the opening: uav1's upload alone makes version 1
+
+    assert coord.version == 1 and "1 of 3" in coord.store.round(0).note  # type: ignore[union-attr]
+
+
 def test_round_rules(tmp_path: Path) -> None:
     coord = coordinator(tmp_path, **{"federation.participation_ratio": 0.34})
     selected = coord.status(1000.0)["round"]["selected"]
