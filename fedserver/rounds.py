@@ -558,7 +558,7 @@ class Coordinator:
                 "pending": len(self._pending),
             }
             if self._round is not None:
-                rnd = self._round
+                rnd, deadline = self._round, self._deadline()
                 out["round"] = {
                     "round_id": rnd.round_id,
                     "status": rnd.status,
@@ -566,8 +566,8 @@ class Coordinator:
                     "selected": list(rnd.selected),
                     "uploaded": sorted(self._inbox_clients(), key=self._index.__getitem__),
                     "opened": rnd.opened,
-                    "deadline": self._deadline(),
-                    "deadline_in_s": max(0.0, self._deadline() - now),
+                    "deadline": deadline,
+                    "deadline_in_s": max(0.0, deadline - now),
                     "quorum": self.settings.quorum,
                 }
             return out
