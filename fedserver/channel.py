@@ -171,6 +171,7 @@ class SimulatedChannel:
                 inbox.updates(),
                 trim_ratio=cfg.trim_ratio,
                 byzantine=cfg.krum_byzantine,
+                base=global_model,
             )
             received = rng.random(n) >= cfg.download_loss
             bytes_down[:] = model_bytes

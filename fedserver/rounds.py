@@ -474,6 +474,7 @@ class Coordinator:
                 uploads.stacked(),
                 trim_ratio=self.cfg.trim_ratio,
                 byzantine=self.cfg.krum_byzantine,
+                base=self.global_model,
             )
             version = self.version + 1
             digest = self._write_model(version, new)

@@ -33,7 +33,7 @@ from fedserver.weights import Layout, NamedArrays, check_compatible, check_finit
 Update: TypeAlias = tuple[NamedArrays, float]
 """One client's model weights and its experience weight."""
 
-STRATEGIES = ("fedavg", "median", "trimmed_mean", "krum", "multi_krum")
+STRATEGIES = ("fedavg", "median", "trimmed_mean", "krum", "multi_krum", "clipped_mean")
 """Names ``aggregate`` knows (the mission schema's ``federation.strategy``)."""
 
 __all__ = [
@@ -43,6 +43,7 @@ __all__ = [
     "UpdateStack",
     "Updates",
     "aggregate",
+    "clipped_mean",
     "fedavg",
     "krum",
     "median",
@@ -238,13 +239,59 @@ def multi_krum(updates: Updates, byzantine: int) -> NamedArrays:
     return fedavg(_subset(st, keep))
 
 
+def clipped_mean(updates: Updates, base: NamedArrays | None = None) -> NamedArrays:
+    """Centred clipping: ``base`` plus the mean of the updates' deltas from it, each delta
+    longer than the round's median delta norm shortened to it (Karimireddy, He and Jaggi,
+    ICML 2021, with the median norm as the radius). ``base`` None: the updates are deltas
+    already (a zero base). The experience weights are ignored.
+
+    An update at the norm bound, or a copy of an old model far from the base, then moves
+    the mean no further than an honest update of median length does; a minority of
+    attackers cannot shift the radius past the honest norms.
+    """
+    layout, weights, tile = _tiled(updates)
+    n, tiles = weights.size, _n_tiles(layout)
+    centre = np.zeros(tiles * TILE, dtype=np.float64)
+    if base is not None:
+        if sorted(base) != sorted(layout.names) or any(
+            np.shape(base[name]) != shape
+            for name, shape in zip(layout.names, layout.shapes, strict=True)
+        ):
+            raise IncompatibleUpdate("the base model's tensors differ from the updates'")
+        centre[: layout.size] = np.concatenate(
+            [np.asarray(base[name], dtype=np.float64).reshape(-1) for name in layout.names]
+        )
+    squares = np.zeros(n, dtype=np.float64)
+    for k in range(tiles):
+        delta = tile(k) - centre[k * TILE : (k + 1) * TILE]
+        squares += np.einsum("ij,ij->i", delta, delta)
+    norms = np.sqrt(squares)
+    radius = float(np.median(norms))
+    scale = np.divide(radius, norms, out=np.ones(n), where=norms > radius)
+    # base + sum_i (scale_i / n) (u_i - base) = (1 - sum_i share_i) base + sum_i share_i u_i
+    shares = scale / n
+    keep = 1.0 - float(shares.sum())
+    flat = np.concatenate(
+        [np.dot(shares, tile(k)) + keep * centre[k * TILE : (k + 1) * TILE] for k in range(tiles)]
+    )
+    if not np.isfinite(flat[: layout.size]).all():
+        _raise_non_finite(updates)
+    return _split(flat, layout)
+
+
 def aggregate(
-    name: str, updates: Updates, *, trim_ratio: float = 0.1, byzantine: int = 1
+    name: str,
+    updates: Updates,
+    *,
+    trim_ratio: float = 0.1,
+    byzantine: int = 1,
+    base: NamedArrays | None = None,
 ) -> NamedArrays:
     """Aggregate with the strategy called ``name`` (one of ``STRATEGIES``).
 
     ``trim_ratio`` is read by ``trimmed_mean`` only, ``byzantine`` (f) by ``krum`` and
-    ``multi_krum`` only.
+    ``multi_krum`` only, ``base`` (the model the updates started from; None for deltas) by
+    ``clipped_mean`` only.
     """
     strategies: dict[str, Callable[[Updates], NamedArrays]] = {
         "fedavg": fedavg,
@@ -252,6 +299,7 @@ def aggregate(
         "trimmed_mean": lambda u: trimmed_mean(u, trim_ratio),
         "krum": lambda u: krum(u, byzantine),
         "multi_krum": lambda u: multi_krum(u, byzantine),
+        "clipped_mean": lambda u: clipped_mean(u, base),
     }
     if name not in strategies:
         raise ValueError(f"unknown strategy {name!r}; expected one of {list(STRATEGIES)}")

@@ -466,7 +466,9 @@ class Federation(_Section):
     """Probability that the global model's download to one UAV is lost."""
     send_paths: Annotated[int, Field(ge=1, le=8)] = 1
     """Independent paths each upload is sent over (duplicates removed at the server)."""
-    strategy: Literal["fedavg", "median", "trimmed_mean", "krum", "multi_krum"] = "fedavg"
+    strategy: Literal["fedavg", "median", "trimmed_mean", "krum", "multi_krum", "clipped_mean"] = (
+        "fedavg"
+    )
     trim_ratio: Annotated[float, Field(ge=0, lt=0.5)] = 0.1
     """Share trimmed from each end, trimmed_mean."""
     krum_byzantine: Annotated[int, Field(ge=0)] = 1

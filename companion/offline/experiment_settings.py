@@ -35,7 +35,7 @@ EXTRAS = ("byzantine", "search")
 """Experiments beyond the paper's Section 5 (not part of ``all``)."""
 NAMES = (*EXPERIMENTS, *EXTRAS, "all")
 
-BYZANTINE_STRATEGIES = ("fedavg", "median", "trimmed_mean", "krum", "multi_krum")
+BYZANTINE_STRATEGIES = ("fedavg", "median", "trimmed_mean", "krum", "multi_krum", "clipped_mean")
 BYZANTINE_ATTACKS = ("sign_flip", "scaled", "random", "stale")
 BYZANTINE_UAVS = 5
 

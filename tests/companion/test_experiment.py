@@ -224,7 +224,7 @@ def test_byzantine_runs_end_to_end(tmp_path):
         out=tmp_path, seeds=1, episodes=2, mission="quick", progress=False,
         overrides={"learning.actor_hidden": [32], "learning.critic_hidden": [32]},
     )  # fmt: skip
-    chosen = {"fedavg-none", "krum-sign_flip-a1", "median-stale-a2"}
+    chosen = {"fedavg-none", "krum-sign_flip-a1", "median-stale-a2", "clipped_mean-scaled-a1"}
     specs = [s for s in plan("byzantine", opts) if s.setting.label in chosen]
 
     execute_all(specs, opts)
@@ -233,11 +233,11 @@ def test_byzantine_runs_end_to_end(tmp_path):
     summary = rows(folder / "summary.csv")
     assert {r["setting"] for r in summary} == chosen
     assert all(r["success_last100"] != "" for r in summary)
-    assert len({s.key for s in specs}) == 3  # the attack is part of what decides a run
+    assert len({s.key for s in specs}) == 4  # the attack is part of what decides a run
     table = (folder / "summary.md").read_text()
     assert "| strategy | no attacker | sign_flip, 1 of 5 |" in table
     assert "| krum |" in table and "| multi_krum |" in table
-    for strategy in ("fedavg", "krum", "median"):
+    for strategy in ("fedavg", "krum", "median", "clipped_mean"):
         assert (folder / f"byzantine-{strategy}.png").stat().st_size > 1000
 
 

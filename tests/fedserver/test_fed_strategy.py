@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fedserver import IncompatibleUpdate, NamedArrays, aggregate, fedavg, median, trimmed_mean
-from fedserver.strategy import UpdateStack, krum, multi_krum, stack
+from fedserver.strategy import STRATEGIES, UpdateStack, clipped_mean, krum, multi_krum, stack
 from fedserver.weights import Layout
 
 
@@ -153,7 +153,7 @@ def test_aggregate_rejects_unknown_name() -> None:
         aggregate("bulyan", [(_model(1.0), 1.0)])
 
 
-@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean", "krum", "multi_krum"])
+@pytest.mark.parametrize("strategy", STRATEGIES)
 def test_empty_updates_are_rejected(strategy: str) -> None:
     with pytest.raises(ValueError, match=r"empty list of updates"):
         aggregate(strategy, [])
@@ -176,7 +176,7 @@ def test_zero_weight_client_does_not_count() -> None:
     np.testing.assert_array_equal(out["actor.0.bias"], np.full(2, 1.0, np.float32))
 
 
-@pytest.mark.parametrize("strategy", ["fedavg", "median", "trimmed_mean", "krum", "multi_krum"])
+@pytest.mark.parametrize("strategy", STRATEGIES)
 def test_mismatched_shape_names_the_tensor(strategy: str) -> None:
     bad = _model(1.0)
     bad["actor.0.bias"] = np.zeros(3, np.float32)
@@ -364,3 +364,64 @@ def test_krum_refuses_a_non_finite_update() -> None:
 
     with pytest.raises(IncompatibleUpdate, match=r"update 3 .*'a' has 1 non-finite"):
         krum(updates, byzantine=1)
+
+
+# -- Centred clipping ------------------------------------------------------------------------
+
+
+def test_clipped_mean_clips_each_delta_to_the_median_norm_then_averages() -> None:
+    base = {"w": np.array([1.0, -1.0, 0.5])}
+    unit = np.eye(3)
+    lengths = [1.0, 2.0, 3.0, 10.0, 100.0]  # median 3: the last two are cut to 3
+    directions = [unit[0], unit[1], unit[2], -unit[0], unit[1]]
+    updates = [({"w": base["w"] + a * d}, 1.0) for a, d in zip(lengths, directions, strict=True)]
+
+    out = clipped_mean(updates, base)
+
+    clipped = [min(a, 3.0) * d for a, d in zip(lengths, directions, strict=True)]
+    np.testing.assert_allclose(out["w"], base["w"] + np.mean(clipped, axis=0), atol=1e-12)
+    assert out["w"].dtype == np.float64
+
+
+def test_clipped_mean_bounds_one_attacker_at_the_norm_bound_where_fedavg_is_destroyed() -> None:
+    rng = np.random.default_rng(0)
+    base = {"w": rng.normal(size=1000).astype(np.float32)}
+    honest_step = rng.normal(size=1000) * 0.01  # each honest UAV moves about the same way
+    honest = [
+        ({"w": (base["w"] + honest_step + rng.normal(size=1000) * 0.002).astype(np.float32)}, 1.0)
+        for _ in range(4)
+    ]
+    bound = np.linalg.norm(base["w"])  # max_update_ratio 1: the attack stretched to it
+    attack = {
+        "w": (base["w"] - honest_step / np.linalg.norm(honest_step) * bound).astype(np.float32)
+    }
+    updates = [*honest, (attack, 1.0)]
+
+    robust = clipped_mean(updates, base)["w"] - base["w"]
+    plain = fedavg(updates)["w"] - base["w"]
+
+    median_norm = float(np.median([np.linalg.norm(u["w"] - base["w"]) for u, _ in updates]))
+    assert np.linalg.norm(plain) > 10 * np.linalg.norm(honest_step)  # FedAvg is thrown far
+    assert np.linalg.norm(robust) <= median_norm * (1 + 1e-6)
+    assert float(robust @ honest_step) > 0  # still a step the honest way
+
+
+def test_clipped_mean_of_deltas_has_a_zero_base_and_the_same_bits_stacked() -> None:
+    updates = _random_updates(6, np.float32)
+    zero = {name: np.zeros_like(a) for name, a in updates[0][0].items()}
+
+    listed = aggregate("clipped_mean", updates)
+    for name, value in listed.items():
+        np.testing.assert_array_equal(aggregate("clipped_mean", stack(updates))[name], value)
+        np.testing.assert_array_equal(clipped_mean(updates, zero)[name], value)
+
+
+def test_clipped_mean_refuses_a_base_of_another_model_and_a_non_finite_update() -> None:
+    updates = _random_updates(4, np.float32)
+    other = {"a": np.zeros((1, 1), np.float32)}
+
+    with pytest.raises(IncompatibleUpdate, match="base model"):
+        clipped_mean(updates, other)
+    updates[1][0]["a"][0, 0] = np.nan
+    with pytest.raises(IncompatibleUpdate, match=r"update 1 .*'a' has 1 non-finite"):
+        clipped_mean(updates)
