@@ -117,6 +117,18 @@ def test_a_deadline_from_the_rounds_opening_splits_a_long_sortie(tmp_path: Path)
     assert coord.version == 1 and "1 of 3" in coord.store.round(0).note  # type: ignore[union-attr]
 
 
+def test_a_clipped_mean_round_cuts_the_long_upload_to_the_median_step(tmp_path: Path) -> None:
+    coord = coordinator(tmp_path, **{"federation.strategy": "clipped_mean"})
+    for client, amount in zip(CLIENTS, (0.01, 0.02, 0.2), strict=True):
+        coord.offer(upload(client, amount), now=1001.0)
+
+    assert coord.version == 1
+    base = small_model()
+    for name, value in coord.global_model.items():  # steps 0.01, 0.02 and 0.2 cut to 0.02
+        step = (np.float32(0.01) + np.float32(0.02) + np.float32(0.02)) / 3
+        np.testing.assert_allclose(value, base[name] + step, atol=2e-6)
+
+
 def test_round_rules(tmp_path: Path) -> None:
     coord = coordinator(tmp_path, **{"federation.participation_ratio": 0.34})
     selected = coord.status(1000.0)["round"]["selected"]
