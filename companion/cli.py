@@ -95,7 +95,7 @@ def _add_train(sub: _Commands) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument(
         "--state",
-        choices=("paper", "extended", "search", "belief"),
+        choices=("paper", "extended", "search", "belief", "guided"),
         default=None,
         help="override the mission's learning.state",
     )

@@ -339,11 +339,12 @@ class Episode(_Section):
 class Learning(_Section):
     """PPO settings; defaults are the paper's Table 3."""
 
-    state: Literal["paper", "extended", "search", "belief"] = "paper"
+    state: Literal["paper", "extended", "search", "belief", "guided"] = "paper"
     """paper: Algorithm 1 (n_sensors + 4 values); extended: + proximity of the nearest
     object and a gas-level feature; search: extended + the wind, a memory of detections
     and the swarm's shared detections; belief: search + a summary of the UAV's belief over
-    where the source is, infotaxis's (docs/perception.md)."""
+    where the source is, infotaxis's; guided: belief + the heading infotaxis takes on that
+    belief (docs/perception.md)."""
     reward: Literal["paper", "progress"] = "paper"
     """paper: Algorithm 2 (alignment with the sensed gradient); progress: the true distance
     gained towards the source per step, over speed x decision_period (simulation only;
@@ -373,6 +374,18 @@ class Learning(_Section):
     """The arrival test of offline training: truth (within th_succ of the source, the
     paper's) or onboard (the concentration test a live flight uses, so the policy learns
     to go where that test fires: in a wind-carried plume, the downwind side of the source)."""
+    arrival_paid: Literal["declared", "within"] = "declared"
+    """Offline training: which arrivals earn the arrived state's value, every declared one
+    (the default) or only those within th_succ of the source (simulation only: with the
+    on-board test in training, a false declaration then ends the search unpaid)."""
+    warm_start: Literal["none", "infotaxis"] = "none"
+    """Offline training: start every model from a fit to infotaxis's flights (imitation of
+    its actions, the critic fitted to their returns) before PPO (none: from scratch;
+    companion.offline.warm_start)."""
+    warm_start_episodes: Annotated[int, Field(ge=1)] = 60
+    """Infotaxis episodes flown for the warm start."""
+    warm_start_epochs: Annotated[int, Field(ge=1)] = 20
+    """Passes of the warm start's supervised fit over those episodes' steps."""
     torch_threads: Annotated[int, Field(ge=1)] = 1
     """torch intra-op threads; 1 by default (two collapse when the other core is busy)."""
 

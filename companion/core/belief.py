@@ -37,17 +37,32 @@ UAV's own belief, :meth:`TrackedBelief.features` (``N_BELIEF_FEATURES`` values, 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.special import ndtr, pdtr, xlogy
 
-from companion.core.memory import capped_offset
+from companion.core.actions import DIRECTIONS
+from companion.core.memory import N_BELIEF_FEATURES, capped_offset
 from companion.core.perception import PerceptionConfig
-from companion.core.search_policies import SearchArena, SearchInputs, WindTracker, rule_noise_std
+from companion.core.search_policies import (
+    SearchArena,
+    SearchInputs,
+    WindTracker,
+    rule_noise_std,
+)
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, Plume, make_plume
 
-__all__ = ["BeliefSettings", "SourceBelief", "TrackedBelief", "tracked_belief"]
+__all__ = [
+    "BeliefSettings",
+    "Criterion",
+    "SourceBelief",
+    "TrackedBelief",
+    "tracked_belief",
+]
+
+Criterion = Literal["entropy", "space-aware"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +79,29 @@ class BeliefSettings:
     """Share of each outcome's probability spread evenly over all outcomes."""
     not_found: float = 0.5
     """Factor on the cells within the arrival radius of a UAV that was not stopped there."""
+
+
+def poisson_below(edges: np.ndarray, expected: np.ndarray) -> np.ndarray:
+    """(N, E) P(X < edge) for X Poisson with (N,) means ``expected``, at (E,) whole-number
+    ``edges`` >= 1: scipy's ``pdtr(edges - 1, expected)``, summed from the probability mass
+    function's recurrence (a fifth of pdtr's cost on the edges a belief uses)."""
+    edges = np.asarray(edges)
+    whole = np.rint(edges).astype(np.int64)
+    if edges.size == 0 or whole.min() < 1 or not np.allclose(edges, whole):
+        result: np.ndarray = pdtr(edges[None, :] - 1.0, expected[:, None])
+        return result
+    mu = np.asarray(expected, dtype=np.float64)
+    pmf = np.exp(-mu)
+    cdf = pmf.copy()
+    out = np.empty((mu.size, edges.size))
+    k_out = {int(k): j for j, k in enumerate(whole - 1)}
+    for k in range(int(whole.max())):
+        if k > 0:
+            pmf = pmf * mu / k
+            cdf = cdf + pmf
+        if k in k_out:
+            out[:, k_out[k]] = cdf
+    return np.minimum(out, 1.0)
 
 
 class SourceBelief:
@@ -150,8 +188,7 @@ class SourceBelief:
             result: np.ndarray = ndtr((edges[None, :] - c[:, None]) / std[:, None])
             return result
         expected = c * arena.cfg.n_sensors / arena.hit_quantum
-        hits: np.ndarray = pdtr(edges[None, :] - 1.0, expected[:, None])
-        return hits
+        return poisson_below(edges, expected)
 
     def _allowed(self, probs: np.ndarray) -> np.ndarray:
         """Outcome probabilities with the ``outlier`` share spread evenly over all O."""
@@ -178,6 +215,56 @@ class SourceBelief:
         prior = self.arena.prior_wind
         return wind if np.hypot(*wind) >= 0.1 * np.hypot(*prior) else prior
 
+    def move_values(
+        self,
+        row: int,
+        plume: Plume,
+        here: np.ndarray,
+        moves: np.ndarray,
+        criterion: Criterion = "space-aware",
+    ) -> np.ndarray:
+        """(M,) infotaxis's value of each of the action indices ``moves`` from (2,) ``here``
+        on belief ``row`` (lower is better; +inf: the move leaves the area), with the
+        belief's wind ``plume``: the expected entropy after the move's next reading
+        (``entropy``), or the expected search time left (``space-aware``), both counting
+        the chance of finding the source there (companion.core.infotaxis)."""
+        arena = self.arena
+        ahead = here[None, :] + arena.step_length * DIRECTIONS[moves, :2]  # (M, 2)
+        inside = np.all((ahead >= arena.lower) & (ahead <= arena.upper), axis=1)
+        inside |= moves == 0  # staying is always possible
+        belief = self.probability[row]
+        entropy = -float(xlogy(belief, belief).sum())
+        offsets = ahead[:, None, :] - self.cells[None, :, :]  # (M, G, 2)
+        distance = np.linalg.norm(offsets, axis=2)  # (M, G)
+        found = distance <= self.found_radius
+        p_found = (found * belief[None, :]).sum(axis=1)  # (M,)
+        rest = np.where(found, 0.0, belief[None, :])
+        rest /= np.maximum(rest.sum(axis=1, keepdims=True), 1e-300)
+        joint = rest[:, :, None] * self.likelihood(plume, offsets)  # (M, G, O)
+        p_outcome = joint.sum(axis=1)  # (M, O)
+        # S(belief | o) P(o) = P(o) log P(o) - sum_g joint log joint.
+        weighted = xlogy(p_outcome, p_outcome) - xlogy(joint, joint).sum(axis=1)  # (M, O)
+        if criterion == "entropy":
+            expected = (1.0 - p_found) * weighted.sum(axis=1) - entropy
+        else:
+            expected = (1.0 - p_found) * self._steps_left(joint, p_outcome, weighted, distance)
+        return np.where(inside, expected, np.inf)
+
+    def _steps_left(
+        self, joint: np.ndarray, p_outcome: np.ndarray, weighted: np.ndarray, distance: np.ndarray
+    ) -> np.ndarray:
+        """(M,) the expected steps still to fly after each move, not found: over the
+        outcomes, the belief's mean distance to the source plus half its effective number
+        of cells, D + 2^(S_bits - 1) - 1/2, in steps (companion.core.infotaxis)."""
+        step = self.arena.step_length
+        q = np.maximum(p_outcome, 1e-300)
+        bits = weighted / q / np.log(2.0)  # (M, O): the entropy after each outcome
+        mean_distance = np.einsum("mgo,mg->mo", joint, distance) / q
+        cells = np.exp2(bits - 1.0) - 0.5
+        steps = mean_distance / step + cells * self.cell_size / step
+        result: np.ndarray = (p_outcome * steps).sum(axis=1)
+        return result
+
 
 class TrackedBelief:
     """Each of n UAVs' own belief, updated from its own readings and smoothed wind: what
@@ -202,6 +289,9 @@ class TrackedBelief:
         self.near_radius = near_radius
         g = self.grid.cells.shape[0]
         self._log_cells = float(np.log(g))
+
+    n_features = N_BELIEF_FEATURES
+    """Values :meth:`features` gives per UAV."""
 
     def reset(self, n: int) -> None:
         self.grid.reset(n)
@@ -238,9 +328,11 @@ class TrackedBelief:
             "entropy": round(float(entropy[row]), 4),
         }
 
-    def features(self, positions: np.ndarray) -> np.ndarray:
-        """(n, memory.N_BELIEF_FEATURES) the summary of each UAV's belief seen from (n, 3)
-        ``positions`` (the module's table)."""
+    def features(self, positions: np.ndarray, live: np.ndarray | None = None) -> np.ndarray:
+        """(n, :attr:`n_features`) the summary of each UAV's belief seen from (n, 3)
+        ``positions`` (the module's table); ``live`` is for the guided state's planner
+        (:class:`~companion.core.infotaxis.GuidedBelief`)."""
+        del live
         here = np.nan_to_num(np.asarray(positions, dtype=np.float64)[:, :2])
         mean, spread, entropy, mode = self._moments()
         cells = self.grid.cells
@@ -257,6 +349,13 @@ class TrackedBelief:
 
 
 def tracked_belief(mission: Mission, cfg: PerceptionConfig) -> TrackedBelief:
-    """The belief state's beliefs for ``mission`` with ``cfg``'s arrival and detection
-    levels; the noise is the mission's automatic rule's, as a live companion knows it."""
-    return TrackedBelief(SearchArena.of(mission, cfg, rule_noise_std(cfg)), mission)
+    """The belief (or guided) state's beliefs for ``mission`` with ``cfg``'s arrival and
+    detection levels; the noise is the mission's automatic rule's, as a live companion
+    knows it."""
+    arena = SearchArena.of(mission, cfg, rule_noise_std(cfg))
+    if cfg.state == "guided":
+        # Imported here: infotaxis builds on this module.
+        from companion.core.infotaxis import GuidedBelief
+
+        return GuidedBelief(arena, mission)
+    return TrackedBelief(arena, mission)

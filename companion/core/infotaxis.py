@@ -25,14 +25,13 @@ reading (each still chooses its own move). The last metres are the shared final 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.special import xlogy
 
-from companion.core.actions import DIRECTIONS
-from companion.core.belief import BeliefSettings, SourceBelief
+from companion.core.actions import DIRECTIONS, STAY
+from companion.core.belief import BeliefSettings, Criterion, SourceBelief, TrackedBelief
+from companion.core.memory import N_BELIEF_FEATURES, N_PLAN_FEATURES
 from companion.core.search_policies import (
     AltitudeHold,
     SearchArena,
@@ -44,7 +43,7 @@ from companion.core.search_policies import (
 from missions import Mission
 from swarm_common.plume import Plume
 
-__all__ = ["Infotaxis", "InfotaxisSettings"]
+__all__ = ["GuidedBelief", "Infotaxis", "InfotaxisSettings"]
 
 
 @dataclass(frozen=True)
@@ -61,7 +60,7 @@ class InfotaxisSettings:
     """Steps a UAV hovers near the source when the gradient there is not sure."""
     wind_tau_s: float = 8.0
     """Smoothing time of the wind estimate, seconds."""
-    criterion: Literal["entropy", "space-aware"] = "space-aware"
+    criterion: Criterion = "space-aware"
     """entropy: Vergassola et al.'s expected entropy; space-aware: the expected search
     time left, D + 2^(S_bits - 1) - 1/2 (the module's docstring)."""
 
@@ -142,21 +141,6 @@ class Infotaxis:
         climb = self.altitude.follow_plume(pos, climb, z[:, 2], sure_z, in_plume)
         return self.approach.actions(heading, climb, obs.gas, z, live)
 
-    def _steps_left(
-        self, joint: np.ndarray, p_outcome: np.ndarray, weighted: np.ndarray, distance: np.ndarray
-    ) -> np.ndarray:
-        """(M,) the expected steps still to fly after each move, not found: over the
-        outcomes, the belief's mean distance to the source plus half its effective number
-        of cells, D + 2^(S_bits - 1) - 1/2, in steps (the module's docstring)."""
-        arena = self.arena
-        q = np.maximum(p_outcome, 1e-300)
-        bits = weighted / q / np.log(2.0)  # (M, O): the entropy after each outcome
-        mean_distance = np.einsum("mgo,mg->mo", joint, distance) / q
-        cells = np.exp2(bits - 1.0) - 0.5
-        steps = mean_distance / arena.step_length + cells * self.cell_size / arena.step_length
-        result: np.ndarray = (p_outcome * steps).sum(axis=1)
-        return result
-
     def mass_within(self, uav: int, centre: np.ndarray, radius: float) -> float:
         """UAV ``uav``'s belief (the swarm's, shared) of the source within ``radius``
         metres of (2,) or (3,) ``centre``."""
@@ -166,28 +150,49 @@ class Infotaxis:
         return 0 if self.shared else i
 
     def _choose(self, row: int, plume: Plume, here: np.ndarray) -> int:
-        """The move (an action index) of least expected entropy after its next reading."""
-        arena = self.arena
+        """The move (an action index) of least expected entropy or search time after its
+        next reading (:meth:`~companion.core.belief.SourceBelief.move_values`)."""
         moves = self._moves
-        ahead = here[None, :] + arena.step_length * DIRECTIONS[moves, :2]  # (M, 2)
-        inside = np.all((ahead >= arena.lower) & (ahead <= arena.upper), axis=1)
-        inside |= moves == 0  # staying is always possible
-        belief = self.belief[row]
-        entropy = -float(xlogy(belief, belief).sum())
-        offsets = ahead[:, None, :] - self.cells[None, :, :]  # (M, G, 2)
-        distance = np.linalg.norm(offsets, axis=2)  # (M, G)
-        found = distance <= self.found_radius
-        p_found = (found * belief[None, :]).sum(axis=1)  # (M,)
-        rest = np.where(found, 0.0, belief[None, :])
-        rest /= np.maximum(rest.sum(axis=1, keepdims=True), 1e-300)
-        joint = rest[:, :, None] * self.likelihood(plume, offsets)  # (M, G, O)
-        p_outcome = joint.sum(axis=1)  # (M, O)
-        # S(belief | o) P(o) = P(o) log P(o) - sum_g joint log joint.
-        weighted = xlogy(p_outcome, p_outcome) - xlogy(joint, joint).sum(axis=1)  # (M, O)
-        if self.settings.criterion == "entropy":
-            expected = (1.0 - p_found) * weighted.sum(axis=1) - entropy
-        else:
-            expected = (1.0 - p_found) * self._steps_left(joint, p_outcome, weighted, distance)
+        expected = self.grid.move_values(row, plume, here, moves, self.settings.criterion)
         # Ties (a flat belief) are broken at random, far below any real difference.
         expected = expected + 1e-9 * self._rng.random(moves.size)
-        return int(moves[np.argmin(np.where(inside, expected, np.inf))])
+        return int(moves[np.argmin(expected)])
+
+
+class GuidedBelief(TrackedBelief):
+    """The ``guided`` state's belief: each UAV's own infotaxis (4 m cells, the belief
+    state's grid), whose belief the summary describes, and the move it would make now.
+
+    :meth:`features` ends with that move as a unit ENU direction (zero: stay, and for UAVs
+    not live), heading, climb and final approach included: the policy sees what infotaxis
+    would do and learns when to do otherwise (docs/perception.md).
+    """
+
+    n_features = N_BELIEF_FEATURES + N_PLAN_FEATURES
+
+    def __init__(self, arena: SearchArena, mission: Mission, *, seed: int = 0) -> None:
+        super().__init__(arena, mission)
+        settings = InfotaxisSettings(belief=BeliefSettings(cells=25))
+        self.expert = Infotaxis(arena, mission, seed=seed, settings=settings)
+        self.grid = self.expert.grid
+        self.wind = self.expert.wind
+        self.moves = np.zeros(0, dtype=np.int64)
+        """(n,) the action infotaxis takes on the latest readings (stay: not live)."""
+
+    def reset(self, n: int) -> None:
+        self.expert.reset(n)
+        self.moves = np.full(n, STAY, dtype=np.int64)
+
+    def update(self, obs: SearchInputs) -> None:
+        """Infotaxis takes in the live UAVs' readings and chooses (NaN positions: not)."""
+        live = np.asarray(obs.live, dtype=bool) & np.isfinite(obs.positions).all(axis=1)
+        actions = self.expert.act(replace(obs, live=live))
+        self.moves = np.where(live, actions, STAY).astype(np.int64)
+
+    def features(self, positions: np.ndarray, live: np.ndarray | None = None) -> np.ndarray:
+        """(n, :attr:`n_features`) the belief's summary and infotaxis's move (zero where
+        not ``live``)."""
+        move = DIRECTIONS[self.moves].astype(np.float64)
+        if live is not None:
+            move[~np.asarray(live, dtype=bool)] = 0.0
+        return np.column_stack([super().features(positions), move])

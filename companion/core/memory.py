@@ -31,6 +31,7 @@ import numpy as np
 
 __all__ = [
     "N_BELIEF_FEATURES",
+    "N_PLAN_FEATURES",
     "N_SEARCH_FEATURES",
     "WIND_SCALE",
     "SearchMemory",
@@ -42,6 +43,9 @@ __all__ = [
 N_SEARCH_FEATURES = 13
 N_BELIEF_FEATURES = 7
 """The belief state's summary of the source belief (companion.core.belief), after these."""
+N_PLAN_FEATURES = 3
+"""The guided state's move of infotaxis on that belief (a unit ENU direction; zero: stay),
+after the summary (companion.core.infotaxis.GuidedBelief)."""
 WIND_SCALE = 5.0
 """m/s; the wind speed feature is speed / WIND_SCALE, held at 1."""
 _GAS_LEVEL_DECADES = 3.0

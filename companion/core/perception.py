@@ -29,9 +29,9 @@ from typing import Literal, Protocol
 import numpy as np
 
 from companion.core.actions import DIRECTIONS, STAY
-from companion.core.memory import N_BELIEF_FEATURES, N_SEARCH_FEATURES, level
+from companion.core.memory import N_BELIEF_FEATURES, N_PLAN_FEATURES, N_SEARCH_FEATURES, level
 
-StateKind = Literal["paper", "extended", "search", "belief"]
+StateKind = Literal["paper", "extended", "search", "belief", "guided"]
 
 
 class RawReadings(Protocol):
@@ -96,15 +96,17 @@ class PerceptionConfig:
     @property
     def state_size(self) -> int:
         """n_sensor + 4 for the paper's state (16 with 12 sensors), + 2 for extended,
-        + 2 + 13 for search and + 2 + 13 + 7 for belief (companion.core.memory)."""
+        + 2 + 13 for search, + 2 + 13 + 7 for belief and + 2 + 13 + 7 + 2 for guided
+        (companion.core.memory)."""
         return self.n_sensors + 4 + {"paper": 0, "extended": 2}.get(self.state, 2) + self.n_memory
 
     @property
     def n_memory(self) -> int:
-        """Memory features after the extended state's: 13 for search, 13 + 7 for belief."""
-        return {"search": N_SEARCH_FEATURES, "belief": N_SEARCH_FEATURES + N_BELIEF_FEATURES}.get(
-            self.state, 0
-        )
+        """Memory features after the extended state's: 13 for search, 13 + 7 for belief,
+        13 + 7 + 2 for guided (the belief's and infotaxis's heading on it)."""
+        belief = N_SEARCH_FEATURES + N_BELIEF_FEATURES
+        sizes = {"search": N_SEARCH_FEATURES, "belief": belief, "guided": belief + N_PLAN_FEATURES}
+        return sizes.get(self.state, 0)
 
 
 def gas_state(gas: np.ndarray) -> np.ndarray:

@@ -39,6 +39,7 @@ __all__ = [
     "learner_rewards",
     "load_policy",
     "make_policy",
+    "paid_arrivals",
     "perception_config",
     "safe_actions",
 ]
@@ -152,6 +153,15 @@ def learner_rewards(rewards: np.ndarray, arrived_now: np.ndarray, value: float) 
     """(n,) the learner's rewards: Algorithm 2's ``rewards`` (n,), plus ``value``
     (:func:`arrival_value`) on the step each UAV arrives (``arrived_now`` (n,))."""
     return np.asarray(rewards, dtype=np.float64) + value * np.asarray(arrived_now, dtype=bool)
+
+
+def paid_arrivals(learning: Learning, arrived: np.ndarray, arrived_true: np.ndarray) -> np.ndarray:
+    """(n,) the arrivals the offline learner is paid for (``learning.arrival_paid``): every
+    declared one, or only those within th_succ of the source (a false declaration then
+    ends the search unpaid, as the mission counts it: a failure)."""
+    if learning.arrival_paid == "within":
+        return np.asarray(arrived, dtype=bool) & np.asarray(arrived_true, dtype=bool)
+    return np.asarray(arrived, dtype=bool)
 
 
 def gradient_actions(gas: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:

@@ -37,7 +37,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from companion.core.actions import N_ACTIONS, STAY
-from companion.core.step import arrival_value, learner_rewards, perception_config
+from companion.core.step import (
+    arrival_value,
+    learner_rewards,
+    paid_arrivals,
+    perception_config,
+)
 from companion.offline.flight import ArrivalTest, Flight
 from missions import Mission, load_mission
 from sim_vehicle import Swarm
@@ -182,7 +187,8 @@ class GasSearchParallelEnv(ParallelEnv):
         # collision is only a penalty and the UAV flies on, unlike the trainer's trajectory
         # cut (an agent removed from a PettingZoo episode cannot come back).
         done = out.live & ~flight.live
-        rewards = learner_rewards(out.rewards, out.arrived, self._arrival_value)
+        paid = paid_arrivals(self.mission.learning, out.arrived, out.arrived_true)
+        rewards = learner_rewards(out.rewards, paid, self._arrival_value)
         distance = flight.readings.source_distance
         collided = flight.readings.collided
         observations: dict[str, Observation] = {}

@@ -48,6 +48,8 @@ class StepOutcome:
     """Algorithm 2 rewards (the paper's score sums them)."""
     arrived: np.ndarray
     """The UAV was declared arrived on this step (it holds from now on)."""
+    arrived_true: np.ndarray
+    """Declared arrived on this step and within th_succ of the source (simulation only)."""
     learnable: np.ndarray
     """The policy was in control (not holding, not crashed) and its action was flown."""
     terminated: np.ndarray
@@ -89,7 +91,7 @@ class Flight:
         self.score = np.zeros(n, dtype=np.float64)
         self.memory = SearchMemory(n, self.cfg.detection_level)
         self.belief: TrackedBelief | None = None
-        if self.cfg.state == "belief":
+        if self.cfg.state in ("belief", "guided"):
             self.belief = tracked_belief(self.mission, self.cfg)
             self.belief.reset(n)
         self.likelihood = likelihood_arrival(self.mission, self.cfg.arrival_concentration)
@@ -115,7 +117,9 @@ class Flight:
         )
         if self.belief is not None:
             self.belief.update(SearchInputs(r.gas, r.positions, r.wind, self.time_s, self.live))
-            features = np.concatenate([features, self.belief.features(r.positions)], axis=1)
+            features = np.concatenate(
+                [features, self.belief.features(r.positions, self.live)], axis=1
+            )
         return build_state(r, self.cfg, features)
 
     @property
@@ -175,6 +179,7 @@ class Flight:
             live=live,
             rewards=rewards,
             arrived=arrived_now,
+            arrived_true=arrived_now & self.declared_true,
             learnable=learnable,
             terminated=terminated,
             obs=self._state(),

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import time
 from collections import deque
 from collections.abc import Callable
@@ -37,11 +38,12 @@ from tqdm import tqdm
 
 from companion.core.policy import ActorCritic
 from companion.core.ppo import PPO, Diagnostics, PPOConfig, RolloutBuffer
-from companion.core.step import arrival_value, learner_rewards, make_policy
+from companion.core.step import arrival_value, learner_rewards, make_policy, paid_arrivals
 from companion.core.weights import model_nbytes, save_checkpoint
 from companion.offline.federation import HttpFederation
 from companion.offline.flight import Flight
 from companion.offline.train_log import TrainingLog, require_tensorboard
+from companion.offline.warm_start import warm_start
 from fedserver.channel import SimulatedChannel
 from missions import Mission
 from sim_vehicle import Swarm
@@ -107,6 +109,8 @@ def train(
     torch.set_num_threads(mission.learning.torch_threads)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = _Training(mission, mode, n_agents, seed, out_dir, federation)
+    if run.warm_report is not None:
+        (out_dir / "warm_start.json").write_text(json.dumps(run.warm_report, indent=1) + "\n")
     n = run.n
     recent: deque[float] = deque(maxlen=100)
     t0 = time.perf_counter()
@@ -180,7 +184,12 @@ class _Training:
         self.cfg = PPOConfig.from_learning(mission.learning)
         self.shared = shared = mode == "central"
         self.policy = policy = make_policy(mission, 1 if shared else n, obs_dim, seed)
-        if not shared:
+        self.warm_report: dict[str, float] | None = None
+        if mission.learning.warm_start == "infotaxis":
+            init, self.warm_report = warm_start(mission, obs_dim, seed)
+            for i in range(policy.n_agents):
+                policy.set_weights(i, init)
+        elif not shared:
             # Section 4.2: the server sends one initial global model to every UAV.
             init = policy.get_weights(0)
             for i in range(1, n):
@@ -227,7 +236,11 @@ class _Training:
                 out.actions,
                 logp,
                 values,
-                learner_rewards(out.rewards, out.arrived, self.arrived_worth),
+                learner_rewards(
+                    out.rewards,
+                    paid_arrivals(self.mission.learning, out.arrived, out.arrived_true),
+                    self.arrived_worth,
+                ),
                 dones,
                 valid,
                 trunc_values,

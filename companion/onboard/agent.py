@@ -187,7 +187,11 @@ class Agent:
         likely = likelihood_arrival(mission, arrival)
         if self.cfg.n_memory or (swarm and self.cfg.peer_arrival_fraction) or likely:
             # Also without a memory state: the shared detections feed the swarm's arrival.
-            belief = tracked_belief(mission, self.cfg) if self.cfg.state == "belief" else None
+            belief = (
+                tracked_belief(mission, self.cfg)
+                if self.cfg.state in ("belief", "guided")
+                else None
+            )
             self.search = LiveSearch(
                 self.cfg, swarm, link.vehicle_seconds_since, mission.safety.stale_s, belief, likely
             )

@@ -7,12 +7,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.special import pdtr
 from telemetryhelpers import FLYING
 
-from companion.core.belief import tracked_belief
+from companion.core.actions import DIRECTIONS
+from companion.core.belief import BeliefSettings, poisson_below, tracked_belief
+from companion.core.infotaxis import GuidedBelief, Infotaxis, InfotaxisSettings
 from companion.core.likelihood_arrival import LikelihoodArrival
 from companion.core.memory import N_BELIEF_FEATURES, N_SEARCH_FEATURES, SearchMemory
-from companion.core.search_policies import SearchInputs
+from companion.core.search_policies import SearchArena, SearchInputs, rule_noise_std
 from companion.core.step import perception_config
 from companion.offline.flight import Flight
 from companion.onboard.agent import Agent, FlyOptions, LiveReadings
@@ -143,6 +146,70 @@ def test_the_belief_skips_uavs_that_are_not_live() -> None:
 
     np.testing.assert_array_equal(belief.grid.probability, before)  # 0 not live, 1 no fix
     assert np.allclose(before[1], before[1][0])  # still uniform
+
+
+def with_state(mission: Mission, state: str) -> Mission:
+    learning = mission.learning.model_copy(update={"state": state})
+    return mission.model_copy(update={"learning": learning})
+
+
+def test_the_guided_state_ends_with_the_move_infotaxis_makes_on_the_same_belief() -> None:
+    """The guided state's last three values are the move that infotaxis (own belief, 4 m
+    cells, space-aware, its final approach) makes from the UAV's readings: an Infotaxis of
+    those settings fed the same readings holds the same belief and makes the same moves."""
+    mission = with_state(quiet("intermittent_plume"), "guided")
+    flight = placed_flight(mission, [[8.0, 0.0, 0.0], [-25.0, 30.0, 0.0]], seed=3)
+    cfg = flight.cfg
+    assert cfg.state_size == cfg.n_sensors + 4 + 2 + N_SEARCH_FEATURES + N_BELIEF_FEATURES + 3
+    arena = SearchArena.of(mission, cfg, rule_noise_std(cfg))
+    expert = Infotaxis(arena, mission, settings=InfotaxisSettings(belief=BeliefSettings(cells=25)))
+    expert.reset(2)
+    belief = flight.belief
+    assert belief is not None
+    assert isinstance(belief, GuidedBelief)
+
+    def expert_move() -> np.ndarray:
+        r = flight.readings
+        return expert.act(SearchInputs(r.gas, r.positions, r.wind, flight.time_s, flight.live))
+
+    chosen = expert_move()  # the placed readings, which the flight's belief took in
+    np.testing.assert_array_equal(belief.moves, chosen)
+    moves = []
+    for _ in range(40):
+        # The UAVs fly infotaxis's moves, so its final approach and memory are exercised.
+        obs = flight.step(chosen).obs
+        chosen = expert_move()
+        np.testing.assert_allclose(belief.grid.probability, expert.belief, rtol=1e-9)
+        live = flight.live
+        np.testing.assert_allclose(obs[live, -3:], DIRECTIONS[chosen[live]], atol=1e-6)
+        moves.append(chosen.copy())
+    assert len({int(m[0]) for m in moves}) > 2  # it moves, and not one way only
+
+
+def test_the_guided_move_is_zero_for_uavs_not_live() -> None:
+    mission = with_state(quiet("intermittent_plume"), "guided")
+    cfg = perception_config(mission, 0.01, 1e-5)
+    belief = tracked_belief(mission, cfg)
+    belief.reset(2)
+    positions = np.array([[10.0, 0.0, 12.0], [-10.0, 0.0, 12.0]])
+    gas = np.zeros((2, cfg.n_sensors))
+    belief.update(SearchInputs(gas, positions, np.zeros((2, 3)), 0.0, np.array([True, False])))
+    features = belief.features(positions, np.array([True, False]))
+    assert features.shape == (2, N_BELIEF_FEATURES + 3)
+    assert np.linalg.norm(features[0, -3:]) > 0.5  # a flat belief: head for the middle
+    np.testing.assert_array_equal(features[1, -3:], 0.0)
+
+
+def test_poisson_below_is_scipys_poisson_cdf() -> None:
+    edges = np.array([1.0, 2.0, 4.0, 9.0, 17.0])
+    means = np.concatenate([[0.0], np.geomspace(1e-9, 400.0, 300)])
+    np.testing.assert_allclose(
+        poisson_below(edges, means), pdtr(edges[None, :] - 1.0, means[:, None]), atol=1e-12
+    )
+    fractional = np.array([0.5, 2.5])  # not whole numbers: scipy's own
+    np.testing.assert_allclose(
+        poisson_below(fractional, means), pdtr(fractional[None, :] - 1.0, means[:, None])
+    )
 
 
 # -- the likelihood arrival test (episode.arrival_likelihood) ------------------------------
