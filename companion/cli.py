@@ -82,8 +82,8 @@ def _add_train(sub: _Commands) -> None:
     t.add_argument(
         "--episodes",
         type=int,
-        default=1000,
-        help="training episodes (default 1000: enough for >= 95%% success on unseen maps)",
+        default=None,
+        help="training episodes (default: the mission's learning.episodes, 1000 unless set)",
     )
     t.add_argument("--mode", choices=("frl", "central", "independent"), default="frl")
     t.add_argument(
@@ -365,14 +365,15 @@ def _positive(name: str, value: int | None) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    _positive("episodes", args.episodes)
     _positive("agents", args.agents)
     mission = _mission(args, args.state)
+    episodes = mission.learning.episodes if args.episodes is None else args.episodes
+    _positive("episodes", episodes)
     result = train(
         mission,
         mode=args.mode,
         n_agents=args.agents,
-        episodes=args.episodes,
+        episodes=episodes,
         seed=args.seed,
         out_dir=args.out,
         progress=not args.no_progress,

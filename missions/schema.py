@@ -377,7 +377,12 @@ class Learning(_Section):
     arrival_paid: Literal["declared", "within"] = "declared"
     """Offline training: which arrivals earn the arrived state's value, every declared one
     (the default) or only those within th_succ of the source (simulation only: with the
-    on-board test in training, a false declaration then ends the search unpaid)."""
+    on-board test in training, a false declaration then ends the search unpaid, and with
+    the progress reward a stay within th_succ earns ``arrival_reward`` before the test
+    fires, as a stay at the target)."""
+    episodes: Annotated[int, Field(ge=1)] = 1000
+    """Training episodes of ``companion train`` without ``--episodes`` (1000: enough for
+    >= 95% success on unseen maps of the paper's mission)."""
     warm_start: Literal["none", "infotaxis"] = "none"
     """Offline training: start every model from a fit to infotaxis's flights (imitation of
     its actions, the critic fitted to their returns) before PPO (none: from scratch;

@@ -157,8 +157,11 @@ class SourceBelief:
         from the candidate sources (the source at the UAV's altitude)."""
         c = self._concentration(plume, offsets)
         below = self._below(c, self._levels)
-        cdf = np.column_stack([np.zeros(c.size), below, np.ones(c.size)])
-        probs = self._allowed(np.diff(cdf, axis=1))
+        probs = np.empty((c.size, below.shape[1] + 1))
+        probs[:, 0] = below[:, 0]
+        np.subtract(below[:, 1:], below[:, :-1], out=probs[:, 1:-1])
+        np.subtract(1.0, below[:, -1], out=probs[:, -1])
+        probs = self._allowed(probs)
         return probs.reshape(*offsets.shape[:-1], probs.shape[1])
 
     def outcome_likelihood(self, plume: Plume, offsets: np.ndarray, outcome: int) -> np.ndarray:
@@ -235,7 +238,7 @@ class SourceBelief:
         belief = self.probability[row]
         entropy = -float(xlogy(belief, belief).sum())
         offsets = ahead[:, None, :] - self.cells[None, :, :]  # (M, G, 2)
-        distance = np.linalg.norm(offsets, axis=2)  # (M, G)
+        distance = np.hypot(offsets[..., 0], offsets[..., 1])  # (M, G)
         found = distance <= self.found_radius
         p_found = (found * belief[None, :]).sum(axis=1)  # (M,)
         rest = np.where(found, 0.0, belief[None, :])

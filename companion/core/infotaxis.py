@@ -189,6 +189,11 @@ class GuidedBelief(TrackedBelief):
         actions = self.expert.act(replace(obs, live=live))
         self.moves = np.where(live, actions, STAY).astype(np.int64)
 
+    def summary(self, row: int) -> dict[str, object]:
+        """The belief's summary, and the move infotaxis would make now (a unit ENU
+        direction; zero: stay)."""
+        return {**super().summary(row), "infotaxis_move": DIRECTIONS[self.moves[row]].tolist()}
+
     def features(self, positions: np.ndarray, live: np.ndarray | None = None) -> np.ndarray:
         """(n, :attr:`n_features`) the belief's summary and infotaxis's move (zero where
         not ``live``)."""

@@ -146,11 +146,15 @@ class Flight:
         self.t += 1
         collided = self.readings.collided & ~self.crashed
         if self.mission.learning.reward == "progress":
+            at_target = self.declared
+            if self.mission.learning.arrival_paid == "within":
+                # Paid by the truth: a stay within th_succ is a stay at the target.
+                at_target = at_target | self._within()
             rewards = progress_reward(
                 before.source_distance,
                 self.readings.source_distance,
                 collided,
-                self.declared,
+                at_target,
                 actions,
                 ep.speed * ep.decision_period,
                 self.cfg,

@@ -108,12 +108,12 @@ def train(
         require_tensorboard()  # a missing extra fails before anything is written
     torch.set_num_threads(mission.learning.torch_threads)
     out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()  # the warm start is part of the training time
     run = _Training(mission, mode, n_agents, seed, out_dir, federation)
     if run.warm_report is not None:
         (out_dir / "warm_start.json").write_text(json.dumps(run.warm_report, indent=1) + "\n")
     n = run.n
     recent: deque[float] = deque(maxlen=100)
-    t0 = time.perf_counter()
     csv_path = out_dir / "episodes.csv"
     bar = tqdm(range(episodes), desc=f"train {mode} x{n}", disable=not progress, unit="ep")
     with contextlib.ExitStack() as stack, csv_path.open("w", newline="") as fh:

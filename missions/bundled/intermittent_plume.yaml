@@ -36,10 +36,17 @@ episode:
   # with probability 0.9. The concentration test alone misses most UAVs that come within
   # th_succ across the wind or below the source (docs/perception.md).
   arrival_likelihood: 0.9
-# Beyond the paper (docs/perception.md): the belief state (the search state's wind, memory
-# of detections and the swarm's shared ones, and a summary of the UAV's belief over where
-# the source is), the progress reward, and training's arrival by the on-board test.
+# Beyond the paper (docs/perception.md): the guided state (the search state's wind, memory
+# of detections and the swarm's shared ones, a summary of the UAV's belief over where the
+# source is, and the move its own infotaxis would make), the progress reward, training's
+# arrival by the on-board test paid only where it is true, and a warm start: the models
+# first imitate infotaxis, then PPO trains them, at a sixth of the paper's learning rate
+# (at 3e-4 the warm-started policy fell apart; docs/results.md).
 learning:
-  state: belief
+  state: guided
   reward: progress
   train_arrival: onboard
+  arrival_paid: within
+  warm_start: infotaxis
+  learning_rate: 5.0e-5
+  episodes: 300

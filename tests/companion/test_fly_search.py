@@ -29,6 +29,7 @@ from sim_vehicle.mavlink import RESET_VEHICLE, SIM_CMD_RESET, MavlinkServer, Por
 
 CHECKPOINT = Path(__file__).parent.parent / "data" / "wind_search.safetensors"
 BELIEF_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_belief.safetensors"
+GUIDED_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_guided.safetensors"
 """The belief state: ``companion train --mission intermittent_plume --state belief --set
 world.map_change_period=1`` (seed 0), before the mission took up both and the swarm's arrival
 test; 37% success on unseen maps, the best of the belief-state runs (docs/results.md)."""

@@ -75,3 +75,20 @@ def test_a_false_declaration_is_paid_only_under_the_declared_rule() -> None:
     assert paid_arrivals(declared, out.arrived, out.arrived_true).tolist() == [True, True]
     assert paid_arrivals(within, out.arrived, out.arrived_true).tolist() == [False, True]
     assert arrival_value(within) > 50.0  # what the false one forgoes
+
+
+def test_under_the_within_rule_a_stay_at_the_source_pays_before_the_test_fires() -> None:
+    # An arrival level no reading reaches: the test never fires; UAV 0 hovers 1 m from the
+    # leak, UAV 1 10 m from it.
+    rewards = {}
+    for rule in ("declared", "within"):
+        mission = quiet("wind_plume", arrival_concentration=1e9)
+        learning = mission.learning.model_copy(update={"arrival_paid": rule})
+        mission = mission.model_copy(update={"learning": learning})
+        flight = placed_flight(mission, [[0.0, 0.0, 1.0], [0.0, 10.0, 0.0]])
+        out = flight.step(np.zeros(2, dtype=np.int64))  # both stay
+        assert not out.arrived.any()
+        rewards[rule] = out.rewards.tolist()
+    learning = quiet("wind_plume").learning
+    assert rewards["declared"] == [-learning.reward_clip, -learning.reward_clip]
+    assert rewards["within"] == [learning.arrival_reward, -learning.reward_clip]
