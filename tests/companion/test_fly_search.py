@@ -29,10 +29,12 @@ from sim_vehicle.mavlink import RESET_VEHICLE, SIM_CMD_RESET, MavlinkServer, Por
 
 CHECKPOINT = Path(__file__).parent.parent / "data" / "wind_search.safetensors"
 BELIEF_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_belief.safetensors"
-GUIDED_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_guided.safetensors"
 """The belief state: ``companion train --mission intermittent_plume --state belief --set
 world.map_change_period=1`` (seed 0), before the mission took up both and the swarm's arrival
 test; 37% success on unseen maps, the best of the belief-state runs (docs/results.md)."""
+GUIDED_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_guided.safetensors"
+"""The guided state: ``companion train --mission intermittent_plume --seed 0`` (the
+mission's defaults: the warm start on infotaxis, then 300 episodes of PPO)."""
 SPEEDUP = 5.0
 MISSION = "wind_plume"
 STARTS = ((-5.0, 3.0), (-42.0, 22.0))
@@ -197,3 +199,26 @@ def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
     assert np.linalg.norm(np.asarray(belief["mean_en"]) - source[:2]) < 12.0, (belief, source)
     if summary["reached_source"]:
         assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= 3.0
+
+
+@pytest.mark.slow  # 15 s; the default run flies the search state live with its peers
+def test_the_guided_state_flies_live_on_its_own_infotaxis_to_the_leak(
+    intermittent_server: Any, tmp_path: Path
+) -> None:
+    # The same start on the guided state: the companion keeps its own infotaxis on board
+    # (belief, final approach) and the policy reads the move it would make.
+    sim, ports, _ = intermittent_server
+    flying = ["--model", str(GUIDED_CHECKPOINT)]
+    _, summary = fly_one(ports, "intermittent_plume", flying, 60, tmp_path)
+
+    search = summary["search"]
+    assert search["detected"] and search["wind_enu"] is not None, search
+    belief = search["belief"]
+    move = np.asarray(belief["infotaxis_move"])
+    assert move.shape == (3,) and np.linalg.norm(move) in (0.0, pytest.approx(1.0)), belief
+    source = np.asarray(sim.world.swarm.map.sources[0])
+    assert belief["entropy"] < 0.6, belief
+    threshold = load_mission("intermittent_plume").episode.success_threshold
+    assert closest_approach(tmp_path / "flight.jsonl", source) <= threshold, summary
+    if summary["reached_source"]:
+        assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= threshold
