@@ -178,15 +178,20 @@ def intermittent_server() -> Iterator[tuple[Any, PortPlan, int]]:
         yield sim, ports, swarm_base
 
 
-@pytest.mark.slow  # 12 s; the default run flies the search state live with its peers
-def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
-    intermittent_server: Any, tmp_path: Path
+@pytest.mark.slow  # 12-15 s each; the default run flies the search state live with its peers
+@pytest.mark.parametrize("state", ["belief", "guided"])
+def test_the_belief_states_fly_live_and_the_belief_closes_in_on_the_leak(
+    state: str, intermittent_server: Any, tmp_path: Path
 ) -> None:
-    # One companion 8 m downwind of the leak in the intermittent plume, on the belief state:
-    # its belief is kept on board from its own hits and misses and the autopilot's wind.
+    # One companion 8 m downwind of the leak in the intermittent plume: its belief is kept on
+    # board from its own hits and misses and the autopilot's wind. On the guided state the
+    # companion also keeps its own infotaxis, and the policy reads the move it would make.
     sim, ports, _ = intermittent_server
-    flying = ["--model", str(BELIEF_CHECKPOINT)]
-    _, summary = fly_one(ports, "intermittent_plume", flying, 40, tmp_path)
+    checkpoint = GUIDED_CHECKPOINT if state == "guided" else BELIEF_CHECKPOINT
+    time_limit = 60 if state == "guided" else 40
+    _, summary = fly_one(
+        ports, "intermittent_plume", ["--model", str(checkpoint)], time_limit, tmp_path
+    )
 
     search = summary["search"]
     assert search["detected"] and search["wind_enu"] is not None, search
@@ -196,29 +201,12 @@ def test_the_belief_state_flies_live_and_its_belief_closes_in_on_the_leak(
     # narrowed it down to a few 4 m cells, around the leak. (Live timing changes the track
     # from run to run: the mean was 10.75 m off in one CI run, within 10 m in others.)
     assert belief["entropy"] < 0.6, belief
-    assert np.linalg.norm(np.asarray(belief["mean_en"]) - source[:2]) < 12.0, (belief, source)
-    if summary["reached_source"]:
-        assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= 3.0
-
-
-@pytest.mark.slow  # 15 s; the default run flies the search state live with its peers
-def test_the_guided_state_flies_live_on_its_own_infotaxis_to_the_leak(
-    intermittent_server: Any, tmp_path: Path
-) -> None:
-    # The same start on the guided state: the companion keeps its own infotaxis on board
-    # (belief, final approach) and the policy reads the move it would make.
-    sim, ports, _ = intermittent_server
-    flying = ["--model", str(GUIDED_CHECKPOINT)]
-    _, summary = fly_one(ports, "intermittent_plume", flying, 60, tmp_path)
-
-    search = summary["search"]
-    assert search["detected"] and search["wind_enu"] is not None, search
-    belief = search["belief"]
-    move = np.asarray(belief["infotaxis_move"])
-    assert move.shape == (3,) and np.linalg.norm(move) in (0.0, pytest.approx(1.0)), belief
-    source = np.asarray(sim.world.swarm.map.sources[0])
-    assert belief["entropy"] < 0.6, belief
     threshold = load_mission("intermittent_plume").episode.success_threshold
-    assert closest_approach(tmp_path / "flight.jsonl", source) <= threshold, summary
+    if state == "belief":
+        assert np.linalg.norm(np.asarray(belief["mean_en"]) - source[:2]) < 12.0, (belief, source)
+    else:
+        move = np.asarray(belief["infotaxis_move"])
+        assert move.shape == (3,) and np.linalg.norm(move) in (0.0, pytest.approx(1.0)), belief
+        assert closest_approach(tmp_path / "flight.jsonl", source) <= threshold, summary
     if summary["reached_source"]:
         assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= threshold
