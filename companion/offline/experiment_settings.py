@@ -53,7 +53,9 @@ DEFAULT_EPISODES = {
     "byzantine": 200,
     "search": 1000,
 }
-"""Episodes per run when ``--episodes`` is not given (the paper trains for 3000)."""
+"""Episodes per run when ``--episodes`` is not given (the paper trains for 3000); the
+``search`` experiment takes each plume mission's ``learning.episodes`` instead (300 for
+the intermittent plume's recipe, 1000 for the others)."""
 
 DEFAULT_SEEDS = {name: (1 if name == "fig6" else 3) for name in (*EXPERIMENTS, *EXTRAS)}
 
@@ -240,16 +242,20 @@ def plan(name: str, opts: SweepOptions) -> list[RunSpec]:
         overrides = {**base, **dict(setting.overrides)}
         mission_name = setting.mission or opts.mission
         mission = load_mission(mission_name, overrides)
+        run_episodes = episodes
+        if opts.episodes is None and name == "search":
+            # Each plume's mission says how long its recipe trains (learning.episodes).
+            run_episodes = mission.learning.episodes
         for seed in range(n_seeds):
             eval_episodes = opts.eval_episodes if setting.evaluate else 0
-            key = _key(mission, setting, episodes, seed, eval_episodes, name)
+            key = _key(mission, setting, run_episodes, seed, eval_episodes, name)
             folder = opts.out / name / "runs" / f"{setting.label}-s{seed}"
             runs.append(
                 RunSpec(
                     experiment=name,
                     setting=setting,
                     seed=seed,
-                    episodes=episodes,
+                    episodes=run_episodes,
                     mission=mission_name,
                     overrides=tuple(overrides.items()),
                     folder=str(folder),

@@ -256,3 +256,14 @@ def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path):
     assert all(0.0 <= v <= 1.0 for v in shares)
     for png in (tmp_path / "search" / "search.png", tmp_path / "search" / "search_episodes.png"):
         assert png.is_file() and png.stat().st_size > 1000
+
+
+def test_the_search_experiment_trains_each_plume_for_its_missions_episodes(tmp_path):
+    from companion.offline.experiment import SweepOptions, plan
+
+    by_plume = {s.setting.label: s.episodes for s in plan("search", SweepOptions(out=tmp_path))}
+    # The intermittent recipe trains 300 episodes (learning.episodes), the others 1000.
+    assert by_plume["intermittent"] == 300
+    assert {v for k, v in by_plume.items() if k != "intermittent"} == {1000}
+    asked = plan("search", SweepOptions(out=tmp_path, episodes=7))
+    assert {s.episodes for s in asked} == {7}
