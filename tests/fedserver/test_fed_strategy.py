@@ -234,7 +234,10 @@ def test_fedavg_shares_are_unchanged_by_the_power_of_two_scaling() -> None:
 
     total = sum(weights)
     expected = sum(m["w"] * (w / total) for m, w in zip(models, weights, strict=True))
-    np.testing.assert_allclose(out["w"], expected, rtol=1e-13)
+    # Relative to each element, but an element that the sum cancels to near zero (5e-6 of
+    # values about 1) keeps the sum's absolute rounding, about 1e-17: BLAS builds order the
+    # dot product's terms differently (one failed at rtol 1e-13 alone by 1.4e-17).
+    np.testing.assert_allclose(out["w"], expected, rtol=1e-13, atol=1e-15)
 
 
 def _random_updates(n: int, dtype: type, seed: int = 0) -> list[tuple[NamedArrays, float]]:
