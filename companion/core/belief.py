@@ -20,10 +20,12 @@ scaled by ``not_found`` (soft: the source may be above or below it).
 The source's height is not known to a UAV (the terrain under it is not): the likelihood
 assumes the source at the UAV's own altitude.
 
-Two users: :class:`~companion.core.infotaxis.Infotaxis` plans its moves on it, and the
-``belief`` state (``learning.state: belief``) hands a learned policy a summary of each
-UAV's own belief, :meth:`TrackedBelief.features` (``N_BELIEF_FEATURES`` values, ENU frame;
-:func:`tracked_belief` builds it for a mission):
+Two users: :class:`~companion.core.infotaxis.Infotaxis` plans its moves on it
+(:meth:`SourceBelief.move_values`), and the ``belief`` state (``learning.state: belief``)
+hands a learned policy a summary of each UAV's own belief, :meth:`TrackedBelief.features`
+(``N_BELIEF_FEATURES`` values, ENU frame; :func:`tracked_belief` builds it for a mission;
+the ``guided`` state's :class:`~companion.core.infotaxis.GuidedBelief` adds its own
+infotaxis's move):
 
 ====  =========================================================================
  2    offset from the UAV to the belief's mean / ``length_scale`` (norm <= 1)
@@ -45,12 +47,7 @@ from scipy.special import ndtr, pdtr, xlogy
 from companion.core.actions import DIRECTIONS
 from companion.core.memory import N_BELIEF_FEATURES, capped_offset
 from companion.core.perception import PerceptionConfig
-from companion.core.search_policies import (
-    SearchArena,
-    SearchInputs,
-    WindTracker,
-    rule_noise_std,
-)
+from companion.core.search_policies import SearchArena, SearchInputs, WindTracker, rule_noise_std
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, Plume, make_plume
 
@@ -84,7 +81,7 @@ class BeliefSettings:
 def poisson_below(edges: np.ndarray, expected: np.ndarray) -> np.ndarray:
     """(N, E) P(X < edge) for X Poisson with (N,) means ``expected``, at (E,) whole-number
     ``edges`` >= 1: scipy's ``pdtr(edges - 1, expected)``, summed from the probability mass
-    function's recurrence (a fifth of pdtr's cost on the edges a belief uses)."""
+    function's recurrence (under half of pdtr's cost on the edges a belief uses)."""
     edges = np.asarray(edges)
     whole = np.rint(edges).astype(np.int64)
     if edges.size == 0 or whole.min() < 1 or not np.allclose(edges, whole):
@@ -236,7 +233,6 @@ class SourceBelief:
         inside = np.all((ahead >= arena.lower) & (ahead <= arena.upper), axis=1)
         inside |= moves == 0  # staying is always possible
         belief = self.probability[row]
-        entropy = -float(xlogy(belief, belief).sum())
         offsets = ahead[:, None, :] - self.cells[None, :, :]  # (M, G, 2)
         distance = np.hypot(offsets[..., 0], offsets[..., 1])  # (M, G)
         found = distance <= self.found_radius
@@ -248,6 +244,7 @@ class SourceBelief:
         # S(belief | o) P(o) = P(o) log P(o) - sum_g joint log joint.
         weighted = xlogy(p_outcome, p_outcome) - xlogy(joint, joint).sum(axis=1)  # (M, O)
         if criterion == "entropy":
+            entropy = -float(xlogy(belief, belief).sum())
             expected = (1.0 - p_found) * weighted.sum(axis=1) - entropy
         else:
             expected = (1.0 - p_found) * self._steps_left(joint, p_outcome, weighted, distance)

@@ -73,16 +73,19 @@ def demonstrations(mission: Mission, episodes: int, seed: int) -> Demonstrations
     act_rows: list[np.ndarray] = []
     ret_rows: list[np.ndarray] = []
     successes = []
-    for episode in range(episodes):
+    for _ in range(episodes):
         obs = flight.start()
         # The guided state's own infotaxis already chose; other states fly one beside.
         guided = flight.belief if isinstance(flight.belief, GuidedBelief) else None
-        expert = _expert(mission, flight, int(rng.integers(2**31)))
-        expert.reset(flight.n)
+        expert = None
+        if guided is None:
+            expert = _expert(mission, flight, int(rng.integers(2**31)))
+            expert.reset(flight.n)
         trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         over = False
         while not over:
-            if guided is not None:
+            if expert is None:
+                assert guided is not None
                 actions = guided.moves.copy()
             else:
                 r = flight.readings
@@ -104,7 +107,6 @@ def demonstrations(mission: Mission, episodes: int, seed: int) -> Demonstrations
             obs_rows.append(o[valid])
             act_rows.append(a[valid])
             ret_rows.append(g[valid])
-        del episode
     return Demonstrations(
         obs=np.concatenate(obs_rows).astype(np.float32),
         actions=np.concatenate(act_rows).astype(np.int64),
