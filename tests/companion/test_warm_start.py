@@ -51,7 +51,7 @@ def test_training_with_a_warm_start_starts_every_uav_from_the_fit(tmp_path: Path
     report = json.loads((tmp_path / "warm" / "warm_start.json").read_text())
     assert report["samples"] > 50 and 0.0 <= report["demo_success"] <= 1.0
 
-    cold = short_guided(arrival_paid="within")
+    cold = short_guided(arrival_paid="within", warm_start="none")
     cold_result = train(cold, episodes=1, seed=0, out_dir=tmp_path / "cold", progress=False)
     warm_weights, _ = load_checkpoint(result.model_path)
     cold_weights, _ = load_checkpoint(cold_result.model_path)
