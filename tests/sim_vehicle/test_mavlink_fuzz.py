@@ -406,7 +406,9 @@ def fly_after_fuzz(server: MavlinkServer, port: int, flavour: str) -> None:
         if flavour == "px4":  # setpoints first, then OFFBOARD
             gcs.fly_velocity(1, (north, 0.0, 0.0), 0.5)
             assert gcs.command(1, mav.MAV_CMD_DO_SET_MODE, 129, 6, 0) == mav.MAV_RESULT_ACCEPTED
-        moving = gcs.fly_velocity(1, (north, 0.0, 0.0), 2.5)
+        # 4 s, of which the speed is read over the last: on a busy machine the vehicle clock
+        # lags the wall's, and after 2.5 s the vehicle was still accelerating (1.87 m/s).
+        moving = gcs.fly_velocity(1, (north, 0.0, 0.0), 4.0)
         vn, ve, vd = speed_over(moving, 1.0)
         assert vn == pytest.approx(north, abs=0.1)
         assert abs(ve) < 0.05 and abs(vd) < 0.05
