@@ -279,12 +279,17 @@ class TrackedBelief:
         wind_tau_s: float = 8.0,
         length_scale: float = 50.0,
         near_radius: float = 10.0,
+        grid: SourceBelief | None = None,
+        wind: WindTracker | None = None,
     ) -> None:
+        """``grid`` and ``wind``: a belief and wind estimate kept by someone else (the
+        guided state's infotaxis) to summarize, instead of this one's own."""
         # 4 m cells in a 100 m box: a quarter of infotaxis's cells, a quarter of its cost.
-        self.grid = SourceBelief(
-            arena, mission, BeliefSettings(cells=25) if settings is None else settings
-        )
-        self.wind = WindTracker(arena.prior_wind, wind_tau_s)
+        if grid is None:
+            cells = BeliefSettings(cells=25) if settings is None else settings
+            grid = SourceBelief(arena, mission, cells)
+        self.grid = grid
+        self.wind = WindTracker(arena.prior_wind, wind_tau_s) if wind is None else wind
         self.length_scale = length_scale
         self.near_radius = near_radius
         g = self.grid.cells.shape[0]

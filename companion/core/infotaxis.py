@@ -171,11 +171,9 @@ class GuidedBelief(TrackedBelief):
     n_features = N_BELIEF_FEATURES + N_PLAN_FEATURES
 
     def __init__(self, arena: SearchArena, mission: Mission, *, seed: int = 0) -> None:
-        super().__init__(arena, mission)
         settings = InfotaxisSettings(belief=BeliefSettings(cells=25))
         self.expert = Infotaxis(arena, mission, seed=seed, settings=settings)
-        self.grid = self.expert.grid
-        self.wind = self.expert.wind
+        super().__init__(arena, mission, grid=self.expert.grid, wind=self.expert.wind)
         self.moves = np.zeros(0, dtype=np.int64)
         """(n,) the action infotaxis takes on the latest readings (stay: not live)."""
 

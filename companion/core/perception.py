@@ -96,14 +96,14 @@ class PerceptionConfig:
     @property
     def state_size(self) -> int:
         """n_sensor + 4 for the paper's state (16 with 12 sensors), + 2 for extended,
-        + 2 + 13 for search, + 2 + 13 + 7 for belief and + 2 + 13 + 7 + 2 for guided
+        + 2 + 13 for search, + 2 + 13 + 7 for belief and + 2 + 13 + 7 + 3 for guided
         (companion.core.memory)."""
         return self.n_sensors + 4 + {"paper": 0, "extended": 2}.get(self.state, 2) + self.n_memory
 
     @property
     def n_memory(self) -> int:
         """Memory features after the extended state's: 13 for search, 13 + 7 for belief,
-        13 + 7 + 2 for guided (the belief's and infotaxis's heading on it)."""
+        13 + 7 + 3 for guided (the belief's and the move infotaxis would make on it)."""
         belief = N_SEARCH_FEATURES + N_BELIEF_FEATURES
         sizes = {"search": N_SEARCH_FEATURES, "belief": belief, "guided": belief + N_PLAN_FEATURES}
         return sizes.get(self.state, 0)
