@@ -383,6 +383,10 @@ class Learning(_Section):
     episodes: Annotated[int, Field(ge=1)] = 1000
     """Training episodes of ``companion train`` without ``--episodes`` (1000: enough for
     >= 95% success on unseen maps of the paper's mission)."""
+    guided_belief: Literal["own", "shared"] = "own"
+    """The guided state's infotaxis belief: each UAV's own, from its own readings, or the
+    swarm's, from every UAV's readings (in flight each companion shares every reading
+    over the swarm link, ``GAS_READ``, and keeps its copy of that belief; docs/perception.md)."""
     warm_start: Literal["none", "infotaxis"] = "none"
     """Offline training: start every model from a fit to infotaxis's flights (imitation of
     its actions, the critic fitted to their returns) before PPO (none: from scratch;
@@ -391,6 +395,13 @@ class Learning(_Section):
     """Infotaxis episodes flown for the warm start."""
     warm_start_epochs: Annotated[int, Field(ge=1)] = 20
     """Passes of the warm start's supervised fit over those episodes' steps."""
+    validation_maps: Annotated[int, Field(ge=0)] = 0
+    """Offline training: maps (episodes, greedy actions, the on-board arrival test) on which
+    the global model is scored every ``validation_period`` episodes and after its warm
+    start; the best scored is the one saved (0: the last model, unscored). The maps come
+    from their own seed stream, disjoint from training's and evaluation's."""
+    validation_period: Annotated[int, Field(ge=1)] = 50
+    """Training episodes between two validations (``validation_maps``)."""
     torch_threads: Annotated[int, Field(ge=1)] = 1
     """torch intra-op threads; 1 by default (two collapse when the other core is busy)."""
 

@@ -13,6 +13,10 @@ Standard common-dialect messages only (docs/payload.md is the contract for drive
 - ``DEBUG_FLOAT_ARRAY`` "GAS_HIT" (array_id 5): a UAV's latest gas detection (where, how
   strong, how old), sent by its companion to the others; the sender is the header's
   system id.
+- ``DEBUG_FLOAT_ARRAY`` "GAS_READ" (array_id 6): a UAV's latest readings, hits and misses
+  (where, the mean reading, how old, numbered), for the others' copies of a shared belief
+  (``learning.guided_belief: shared``); each reading is sent in several messages, so one
+  lost datagram loses none.
 
 ``encode_*`` build message objects from plain numpy values; ``PayloadDecoder`` takes parsed
 messages one by one and exposes typed numpy values, so nothing above it sees pymavlink.
@@ -26,8 +30,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
-from collections.abc import Callable, Mapping
+from collections import Counter, deque
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -51,16 +55,21 @@ __all__ = [
     "MAX_SENSORS",
     "MIN_SENSORS",
     "NEAREST_SENSOR_ID",
+    "READINGS_ARRAY_ID",
+    "READINGS_NAME",
+    "READINGS_PER_MESSAGE",
     "Detection",
     "MalformedPayload",
     "PayloadDecoder",
     "PayloadError",
+    "Reading",
     "encode_detection",
     "encode_gas",
     "encode_layout",
     "encode_nearest",
     "encode_neighbours",
     "encode_payload",
+    "encode_readings",
 ]
 
 DEBUG_ARRAY_LENGTH = 58
@@ -78,6 +87,16 @@ DETECTION_NAME = "GAS_HIT"
 DETECTION_ARRAY_ID = 5
 DETECTION_FIELDS = 5
 """Floats of a GAS_HIT before its NaN padding: east, north, up, level, age_s."""
+READINGS_NAME = "GAS_READ"
+READINGS_ARRAY_ID = 6
+READINGS_PER_MESSAGE = 8
+"""Readings one GAS_READ carries: 2 header floats (epoch, count), then 6 per reading."""
+READING_FIELDS = 6
+"""Floats of one reading in a GAS_READ: seq, east, north, up, level, age_s."""
+_READINGS_KEPT = 4096
+"""GAS_READ readings a decoder holds between two ``take_readings``."""
+_EXACT_INT = 1 << 24
+"""Whole numbers below this are exact in float32 (a GAS_READ's epoch and seq)."""
 NEAREST_SENSOR_ID = 0
 """DISTANCE_SENSOR.id of the nearest-object report (other ids are other rangefinders)."""
 DEFAULT_MAX_RANGE = 650.0
@@ -123,6 +142,31 @@ class Detection:
     def age_at(self, now: float) -> float:
         """Seconds since the detection at ``now`` (the decoder's clock): the age it was
         sent with plus the time since it arrived."""
+        return self.age_s + (now - self.received)
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One gas reading another UAV shared (``DEBUG_FLOAT_ARRAY`` "GAS_READ"): a hit or a
+    miss, for a shared belief."""
+
+    system_id: int
+    """Who read it: the MAVLink header's system id of the sender."""
+    epoch: int
+    """The sender's search: a number it draws anew for each search (a restart, an episode)."""
+    seq: int
+    """The reading's number within its search, from 0: (system_id, epoch, seq) is unique."""
+    position_enu: FloatArray
+    """(3,) where, metres in the mission's ENU frame."""
+    level: float
+    """The mean of the k readings, the mission's concentration units."""
+    age_s: float
+    """Seconds from the reading to when it was sent."""
+    received: float
+    """The decoder's clock (``time.monotonic()`` unless given) when it arrived."""
+
+    def age_at(self, now: float) -> float:
+        """Seconds since the reading at ``now`` (the decoder's clock)."""
         return self.age_s + (now - self.received)
 
 
@@ -353,6 +397,43 @@ def encode_detection(
     )
 
 
+def encode_readings(
+    mav: Any,
+    epoch: int,
+    readings: Sequence[tuple[int, npt.ArrayLike, float, float]],
+    time_usec: int = 0,
+) -> Any:
+    """DEBUG_FLOAT_ARRAY "GAS_READ": up to ``READINGS_PER_MESSAGE`` of a UAV's readings, each
+    (seq, (3,) ENU position, mean level, age_s >= 0), of its search ``epoch``.
+
+    ``epoch`` and every seq are whole numbers in [0, 2**24) (exact as float32); everything
+    finite as float32, else ``PayloadError`` naming the field."""
+    if not 1 <= len(readings) <= READINGS_PER_MESSAGE:
+        raise PayloadError(
+            f"readings: 1 to {READINGS_PER_MESSAGE} per message, got {len(readings)}"
+        )
+    if not (isinstance(epoch, (int, np.integer)) and 0 <= epoch < _EXACT_INT):
+        raise PayloadError(f"epoch: a whole number in [0, 2**24), got {epoch!r}")
+    data = np.full(DEBUG_ARRAY_LENGTH, np.nan, dtype=np.float32)
+    data[:2] = (epoch, len(readings))
+    for j, (seq, position, level, age_s) in enumerate(readings):
+        if not (isinstance(seq, (int, np.integer)) and 0 <= seq < _EXACT_INT):
+            raise PayloadError(f"seq: a whole number in [0, 2**24), got {seq!r}")
+        pos = _vector(position, 3, "position_enu")
+        with np.errstate(over="ignore"):
+            wire = np.array([seq, *pos, float(level), float(age_s)]).astype(np.float32)
+        if not np.all(np.isfinite(wire)) or wire[5] < 0:
+            raise PayloadError(
+                f"reading {seq}: position_enu, level and age_s must be finite as float32 "
+                f"(age_s >= 0), got {wire[1:]}"
+            )
+        start = 2 + j * READING_FIELDS
+        data[start : start + READING_FIELDS] = wire
+    return mav.debug_float_array_encode(
+        int(time_usec), READINGS_NAME.encode(), READINGS_ARRAY_ID, [float(x) for x in data]
+    )
+
+
 def encode_payload(
     mav: Any,
     *,
@@ -432,6 +513,8 @@ class PayloadDecoder:
         self._neighbours: dict[int, FloatArray] = {}
         self._neighbour_vel: dict[int, FloatArray] = {}
         self._detections: dict[int, Detection] = {}
+        # Bounded: a decoder nobody drains (or a flood) keeps only the latest.
+        self._readings: deque[Reading] = deque(maxlen=_READINGS_KEPT)
         self._source = 0
         """The sender of the message being handled."""
 
@@ -498,6 +581,14 @@ class PayloadDecoder:
     def detections(self) -> dict[int, Detection]:
         """The latest gas detection heard from each system id (GAS_HIT), by system id."""
         return dict(self._detections)
+
+    def take_readings(self) -> list[Reading]:
+        """The readings (GAS_READ) taken since the last call, in arrival order: each as
+        often as it came (a reading travels in several messages; the receiver drops the
+        copies by (system_id, epoch, seq))."""
+        taken = list(self._readings)
+        self._readings.clear()
+        return taken
 
     @property
     def rejected(self) -> int:
@@ -580,7 +671,46 @@ class PayloadDecoder:
             return self._on_layout_axis(list(LAYOUT_ARRAYS).index(name), m["time_usec"], values)
         if name == DETECTION_NAME:
             return self._on_detection(m)
+        if name == READINGS_NAME:
+            return self._on_readings(m)
         return self._ignore()
+
+    def _on_readings(self, m: Mapping[str, Any]) -> bool:
+        if m["array_id"] != READINGS_ARRAY_ID:
+            return self._reject("readings_array_id", f"GAS_READ with array_id {m['array_id']}")
+        data = np.asarray(m["data"], dtype=np.float32).astype(np.float64)
+        if data.shape != (DEBUG_ARRAY_LENGTH,):
+            return self._reject("readings_values", f"GAS_READ of {data.shape} floats")
+        epoch, count = data[:2]
+        if not (np.isfinite(count) and count == int(count) and 1 <= count <= READINGS_PER_MESSAGE):
+            return self._reject("readings_count", f"count {count}")
+        end = 2 + int(count) * READING_FIELDS
+        if not np.isnan(data[end:]).all():
+            return self._reject("readings_values", f"values after {int(count)} readings")
+        if not (np.isfinite(epoch) and epoch == int(epoch) and 0 <= epoch < _EXACT_INT):
+            return self._reject("readings_epoch", f"epoch {epoch}")
+        rows = data[2:end].reshape(int(count), READING_FIELDS)
+        if not np.all(np.isfinite(rows)):
+            return self._reject("readings_values", "a reading with NaN or infinity")
+        seq = rows[:, 0]
+        if np.any((seq != np.floor(seq)) | (seq < 0) | (seq >= _EXACT_INT)):
+            return self._reject("readings_seq", f"seq {seq.tolist()}")
+        if np.any(rows[:, 5] < 0):
+            return self._reject("readings_age", f"age_s {rows[:, 5].tolist()}")
+        now = self.clock()
+        for row in rows:
+            self._readings.append(
+                Reading(
+                    system_id=self._source,
+                    epoch=int(epoch),
+                    seq=int(row[0]),
+                    position_enu=_frozen(row[1:4].copy()),
+                    level=float(row[4]),
+                    age_s=float(row[5]),
+                    received=now,
+                )
+            )
+        return True
 
     def _on_detection(self, m: Mapping[str, Any]) -> bool:
         if m["array_id"] != DETECTION_ARRAY_ID:

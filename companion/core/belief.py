@@ -281,15 +281,18 @@ class TrackedBelief:
         near_radius: float = 10.0,
         grid: SourceBelief | None = None,
         wind: WindTracker | None = None,
+        shared: bool = False,
     ) -> None:
         """``grid`` and ``wind``: a belief and wind estimate kept by someone else (the
-        guided state's infotaxis) to summarize, instead of this one's own."""
+        guided state's infotaxis) to summarize, instead of this one's own; ``shared``:
+        that belief has one row, the whole swarm's, which every UAV's summary reads."""
         # 4 m cells in a 100 m box: a quarter of infotaxis's cells, a quarter of its cost.
         if grid is None:
             cells = BeliefSettings(cells=25) if settings is None else settings
             grid = SourceBelief(arena, mission, cells)
         self.grid = grid
         self.wind = WindTracker(arena.prior_wind, wind_tau_s) if wind is None else wind
+        self.shared = shared
         self.length_scale = length_scale
         self.near_radius = near_radius
         g = self.grid.cells.shape[0]
@@ -311,10 +314,14 @@ class TrackedBelief:
             plume = self.grid.plume.with_wind(self.grid.usable_wind(winds[i]))
             self.grid.update(int(i), plume, pos[i, :2], int(outcomes[i]))
 
-    def _moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Every belief's mean (n, 2), spread sqrt(var_east + var_north) (n,), entropy
-        over log(cells) (n,) and most probable cell (n, 2)."""
+    def _probability(self, n: int) -> np.ndarray:
+        """(n, G) each UAV's belief: its own row, or the shared one."""
         p = self.grid.probability
+        return np.broadcast_to(p[:1], (n, p.shape[1])) if self.shared else p
+
+    def _moments(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The (n, G) beliefs' means (n, 2), spreads sqrt(var_east + var_north) (n,),
+        entropies over log(cells) (n,) and most probable cells (n, 2)."""
         cells = self.grid.cells
         mean = p @ cells
         var = p @ (cells**2) - mean**2
@@ -325,7 +332,9 @@ class TrackedBelief:
     def summary(self, row: int) -> dict[str, object]:
         """Belief ``row`` for a report: its mean and most probable cell (east, north,
         metres), its spread (m) and its entropy over log(cells)."""
-        mean, spread, entropy, mode = self._moments()
+        p = self.grid.probability
+        mean, spread, entropy, mode = self._moments(p[:1] if self.shared else p)
+        row = 0 if self.shared else row
         return {
             "mean_en": np.round(mean[row], 2).tolist(),
             "mode_en": np.round(mode[row], 2).tolist(),
@@ -339,7 +348,8 @@ class TrackedBelief:
         (:class:`~companion.core.infotaxis.GuidedBelief`)."""
         del live
         here = np.nan_to_num(np.asarray(positions, dtype=np.float64)[:, :2])
-        mean, spread, entropy, mode = self._moments()
+        p = self._probability(here.shape[0])
+        mean, spread, entropy, mode = self._moments(p)
         cells = self.grid.cells
         near = np.linalg.norm(cells[None, :, :] - here[:, None, :], axis=2) <= self.near_radius
         return np.column_stack(
@@ -348,7 +358,7 @@ class TrackedBelief:
                 np.minimum(spread / self.length_scale, 1.0),
                 np.clip(entropy, 0.0, 1.0),
                 capped_offset(mode, here, self.length_scale),
-                (self.grid.probability * near).sum(axis=1),
+                (p * near).sum(axis=1),
             ]
         )
 
@@ -362,5 +372,5 @@ def tracked_belief(mission: Mission, cfg: PerceptionConfig) -> TrackedBelief:
         # Imported here: infotaxis builds on this module.
         from companion.core.infotaxis import GuidedBelief
 
-        return GuidedBelief(arena, mission)
+        return GuidedBelief(arena, mission, shared=mission.learning.guided_belief == "shared")
     return TrackedBelief(arena, mission)

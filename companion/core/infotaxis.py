@@ -166,14 +166,22 @@ class GuidedBelief(TrackedBelief):
     :meth:`features` ends with that move as a unit ENU direction (zero: stay, and for UAVs
     not live), heading, climb and final approach included: the policy sees what infotaxis
     would do and learns when to do otherwise (docs/perception.md).
+
+    ``shared`` (``learning.guided_belief: shared``): one belief for the whole swarm,
+    updated with every UAV's readings; a live companion keeps its copy of it, its own
+    readings through :meth:`update` and its peers' through :meth:`hear`.
     """
 
     n_features = N_BELIEF_FEATURES + N_PLAN_FEATURES
 
-    def __init__(self, arena: SearchArena, mission: Mission, *, seed: int = 0) -> None:
+    def __init__(
+        self, arena: SearchArena, mission: Mission, *, seed: int = 0, shared: bool = False
+    ) -> None:
         settings = InfotaxisSettings(belief=BeliefSettings(cells=25))
-        self.expert = Infotaxis(arena, mission, seed=seed, settings=settings)
-        super().__init__(arena, mission, grid=self.expert.grid, wind=self.expert.wind)
+        self.expert = Infotaxis(arena, mission, seed=seed, settings=settings, shared=shared)
+        super().__init__(
+            arena, mission, grid=self.expert.grid, wind=self.expert.wind, shared=shared
+        )
         self.moves = np.zeros(0, dtype=np.int64)
         """(n,) the action infotaxis takes on the latest readings (stay: not live)."""
 
@@ -186,6 +194,26 @@ class GuidedBelief(TrackedBelief):
         live = np.asarray(obs.live, dtype=bool) & np.isfinite(obs.positions).all(axis=1)
         actions = self.expert.act(replace(obs, live=live))
         self.moves = np.where(live, actions, STAY).astype(np.int64)
+
+    def hear(self, positions: np.ndarray, levels: np.ndarray) -> None:
+        """Take other UAVs' readings into the shared belief: their mean readings ``levels``
+        (m,) at (m, 2 or 3) ENU ``positions``, under this UAV's own wind estimate (a reading
+        travels without its UAV's). Bayes' rule commutes, so the order they come in does
+        not matter. Only for a ``shared`` belief."""
+        if not self.shared:
+            raise ValueError("hear: the guided belief is not shared (learning.guided_belief)")
+        pos = np.asarray(positions, dtype=np.float64).reshape(-1, np.shape(positions)[-1])
+        levels = np.asarray(levels, dtype=np.float64).reshape(-1)
+        if pos.shape[0] != levels.size:
+            raise ValueError(f"hear: {pos.shape[0]} positions but {levels.size} readings")
+        grid = self.grid
+        wind = self.wind.wind[0] if self.wind.wind.shape[0] else grid.arena.prior_wind
+        plume = grid.plume.with_wind(grid.usable_wind(wind))
+        k = grid.arena.cfg.n_sensors
+        outcomes = grid.outcome(np.repeat(levels[:, None], k, axis=1))
+        for here, outcome in zip(pos, outcomes, strict=True):
+            if np.isfinite(here[:2]).all():
+                grid.update(0, plume, here[:2], int(outcome))
 
     def summary(self, row: int) -> dict[str, object]:
         """The belief's summary, and the move infotaxis would make now (a unit ENU

@@ -29,8 +29,10 @@ from sim_vehicle import Swarm
 PolicyFn = Callable[[np.ndarray, Flight], np.ndarray]
 """(state (n, d), flight) -> actions (n,)."""
 
-# Evaluation maps come from this branch of the seed tree; training uses SeedSequence(seed).
-_EVAL_STREAM = 0x5EE
+# Evaluation maps come from this branch of the seed tree; training uses SeedSequence(seed)
+# and its validation (learning.validation_maps) the branch after.
+EVAL_STREAM = 0x5EE
+VALIDATION_STREAM = 0x5EF
 
 
 def model_policy(policy: ActorCritic, greedy: bool = True, seed: int = 0) -> PolicyFn:
@@ -122,10 +124,12 @@ def evaluate(
     seed: int = 0,
     arrival: ArrivalTest = "onboard",
     n_agents: int | None = None,
+    stream: int = EVAL_STREAM,
 ) -> EvalResult:
-    """Fly ``episodes`` episodes on unseen maps and summarize."""
+    """Fly ``episodes`` episodes on unseen maps and summarize (``stream``: the maps' branch
+    of the seed tree; :data:`VALIDATION_STREAM` for training's validation maps)."""
     mission = fresh_maps(mission)
-    rng = np.random.default_rng(np.random.SeedSequence([seed, _EVAL_STREAM]))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, stream]))
     swarm = Swarm(mission, rng, n_agents=n_agents)
     flight = Flight(mission, swarm, arrival=arrival)
     rows: dict[str, list[np.ndarray]] = {
@@ -216,7 +220,7 @@ def trace_episode(
     """Fly unseen-map episode ``episode`` of ``evaluate``'s seed ``seed`` (the same maps)
     and record every UAV's track and first detection."""
     mission = fresh_maps(mission)
-    rng = np.random.default_rng(np.random.SeedSequence([seed, _EVAL_STREAM]))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, EVAL_STREAM]))
     flight = Flight(mission, Swarm(mission, rng), arrival="onboard")
     for _ in range(episode + 1):
         obs = flight.start()

@@ -43,6 +43,7 @@ from companion.core.weights import model_nbytes, save_checkpoint
 from companion.offline.federation import HttpFederation
 from companion.offline.flight import Flight
 from companion.offline.train_log import TrainingLog, require_tensorboard
+from companion.offline.validation import Validation
 from companion.offline.warm_start import warm_start
 from fedserver.channel import SimulatedChannel
 from missions import Mission
@@ -112,6 +113,13 @@ def train(
     run = _Training(mission, mode, n_agents, seed, out_dir, federation)
     if run.warm_report is not None:
         (out_dir / "warm_start.json").write_text(json.dumps(run.warm_report, indent=1) + "\n")
+    validation = (
+        Validation(mission, run.obs_dim, seed, out_dir)
+        if mission.learning.validation_maps
+        else None
+    )
+    if validation is not None:
+        validation.score(0, run.deployed())
     n = run.n
     recent: deque[float] = deque(maxlen=100)
     csv_path = out_dir / "episodes.csv"
@@ -141,10 +149,22 @@ def train(
                 score_avg100=float(np.mean(recent)),
                 env_steps=run.env_steps,
             )
+            if validation is not None and validation.due(episode + 1):
+                row = validation.score(episode + 1, run.deployed())
+                bar.write(f"validation after {episode + 1} episodes: {row}")
             bar.set_postfix(score=f"{np.mean(recent):.2f}")
-    if mode == "independent":
-        run.global_weights = run.policy.get_weights(0)
+    run.global_weights = run.deployed()
     model_path = out_dir / "model.safetensors"
+    if validation is not None:
+        # The last model too, for comparison; the best validated is the one deployed.
+        if validation.scored_at != episodes:
+            validation.score(episodes, run.global_weights)
+        save_checkpoint(
+            out_dir / "model_last.safetensors", run.global_weights, mission, run.obs_dim
+        )
+        assert validation.best_weights is not None
+        run.global_weights = validation.best_weights
+        (out_dir / "validation.json").write_text(json.dumps(validation.report(), indent=1) + "\n")
     save_checkpoint(model_path, run.global_weights, mission, run.obs_dim)
     return TrainResult(
         policy=run.policy,
@@ -174,6 +194,7 @@ class _Training:
         federation: Federation,
     ) -> None:
         self.mission = mission
+        self.mode = mode
         seeds = np.random.SeedSequence(seed).spawn(4)
         rng_world, self.rng_channel = (np.random.default_rng(s) for s in seeds[:2])
         swarm = Swarm(mission, rng_world, n_agents=n_agents)
@@ -213,6 +234,11 @@ class _Training:
         self.experience = np.zeros(n, dtype=np.int64)
         self.arrived_worth = arrival_value(mission.learning)
         self.env_steps = 0
+
+    def deployed(self) -> dict[str, np.ndarray]:
+        """The model this run would deploy now: the global model, or agent 0's
+        (``independent``)."""
+        return self.policy.get_weights(0) if self.mode == "independent" else self.global_weights
 
     def fly(self, log_update: Callable[[Diagnostics], None]) -> None:
         """Fly one episode from ``self.obs``, each UAV updating its learner every horizon

@@ -131,6 +131,10 @@ def fit(
     obs = torch.as_tensor(demos.obs).unsqueeze(0)
     actions = torch.as_tensor(demos.actions)
     returns = torch.as_tensor(demos.returns)
+    with torch.no_grad():
+        # The critic starts at the returns' mean: its output layer's steps of the learning
+        # rate alone take hundreds of updates to reach returns of ~100 (an arrival's worth).
+        policy.critic.biases[-1][0].fill_(float(returns.mean()))
     params = [*policy.actor.parameters(), *policy.critic.parameters()]
     opt = torch.optim.Adam(params, lr=learning_rate)
     n = demos.actions.size

@@ -7,16 +7,25 @@ strongest detection there, and reads the wind from its autopilot (WIND / WIND_CO
 in the memory are vehicle seconds since the search started, as in training (so a run at
 ``--speedup`` 10 remembers as a real one does); a peer's detection age, measured in wall
 seconds by the link, is turned into vehicle seconds by the vehicle link's clock.
+
+With the guided state's shared belief (``learning.guided_belief: shared``) the companion
+keeps its copy of the swarm's belief: it sends every reading it takes (``GAS_READ``) and
+takes in every peer's before its own, as the offline flight's one belief takes in every
+UAV's readings before anyone moves. A peer's reading made before this search began (an
+earlier episode's, by its age) is left out.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
 from companion.core.belief import TrackedBelief
+from companion.core.infotaxis import GuidedBelief
 from companion.core.likelihood_arrival import LikelihoodArrival
 from companion.core.memory import SearchMemory, search_features
 from companion.core.perception import PerceptionConfig
@@ -24,6 +33,7 @@ from companion.core.search_policies import SearchInputs, make_search_policy
 from companion.onboard.swarm_link import SwarmLink
 from companion.onboard.vehicle_state import Telemetry
 from missions import Mission
+from swarm_common.payload import READINGS_PER_MESSAGE
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION, Plume, arrival_concentration, make_plume
 from swarm_common.sensors import detection_level, noise_std, sensor_offsets
 
@@ -104,8 +114,27 @@ class LiveSearch:
         """Decisions whose state carried a peer's detection."""
         self.first_peer_detection_s: float | None = None
         self.first_detection_s: float | None = None
+        self.shared_belief = isinstance(belief, GuidedBelief) and belief.shared
+        """The guided state's shared belief: readings go out and come in (GAS_READ)."""
+        self._readings_lock = threading.Lock()
+        self._recent: deque[tuple[int, np.ndarray, float, float]] = deque(
+            maxlen=READINGS_PER_MESSAGE
+        )
+        self._new_search()
         if swarm is not None:
             swarm.share_detections(self.strongest)
+            if self.shared_belief:
+                swarm.share_readings(self.recent_readings)
+
+    def _new_search(self) -> None:
+        """A new epoch of readings (a whole number exact in float32), numbered from 0."""
+        with self._readings_lock:
+            self._epoch = int(np.random.default_rng().integers(0, 1 << 24))
+            self._seq = 0
+            self._recent.clear()
+        self._search_wall = time.monotonic()
+        self.peer_readings_used = 0
+        """Peers' readings taken into the shared belief in this search."""
 
     def reset(self) -> None:
         """A new search: nothing remembered."""
@@ -117,6 +146,27 @@ class LiveSearch:
         self._best_wall = -np.inf
         self.first_detection_s = self.first_peer_detection_s = None
         self.peer_detections_used = 0
+        self._new_search()
+
+    def recent_readings(self) -> tuple[int, list[tuple[int, np.ndarray, float, float]]] | None:
+        """What this UAV shares for the shared belief: its search epoch and latest readings,
+        each (seq, (3,) ENU position, mean level, time.monotonic()), oldest first."""
+        with self._readings_lock:
+            if not self._recent:
+                return None
+            return self._epoch, list(self._recent)
+
+    def _hear_peers(self, belief: GuidedBelief) -> None:
+        """The peers' readings of this search into the shared belief."""
+        if self.swarm is None:
+            return
+        now = time.monotonic()
+        heard = [r for r in self.swarm.new_readings(now) if now - r.age_s >= self._search_wall]
+        if heard:
+            belief.hear(
+                np.array([r.position_enu for r in heard]), np.array([r.level for r in heard])
+            )
+            self.peer_readings_used += len(heard)
 
     def take_in(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> None:
         """Take in the (1, k) readings at ``tel``'s position, ``t_s`` vehicle seconds into
@@ -140,7 +190,15 @@ class LiveSearch:
         known = np.array([tel.pos_enu is not None])
         inputs = SearchInputs(np.asarray(gas, dtype=np.float64), pos, self._wind, t_s, known)
         if self.belief is not None:
+            if self.shared_belief:
+                assert isinstance(self.belief, GuidedBelief)
+                self._hear_peers(self.belief)
             self.belief.update(inputs)
+            if self.shared_belief and tel.pos_enu is not None:
+                level = float(np.mean(gas))
+                with self._readings_lock:
+                    self._recent.append((self._seq, pos[0].copy(), level, time.monotonic()))
+                    self._seq += 1
         if self.likelihood is not None:
             self.likely_arrived = bool(self.likelihood.update(inputs)[0])
 
@@ -210,6 +268,7 @@ class LiveSearch:
             "strongest_level": float(mem.best_level[0]) if detected else None,
             "peer_detections_used": self.peer_detections_used,
             "first_peer_detection_s": self.first_peer_detection_s,
+            "peer_readings_used": self.peer_readings_used if self.shared_belief else None,
         }
 
 

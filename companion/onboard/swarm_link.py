@@ -15,6 +15,13 @@ mean reading, and its age when sent), with the positions at the same rate; ``det
 gives the peers' latest ones, aged to now, less those older than ``detection_stale_s``.
 Garbage and malformed messages are counted (``errors``), never raised.
 
+With ``share_readings`` (the guided state's shared belief, ``learning.guided_belief:
+shared``) each companion also sends every reading its UAV takes, hit or miss, as
+``DEBUG_FLOAT_ARRAY`` "GAS_READ": its latest ``READINGS_PER_MESSAGE`` readings in every
+message, numbered within the search (an epoch drawn for each search, a seq from 0), so a
+reading goes out several times and one lost datagram loses none. ``new_readings`` gives each
+peer reading once: copies are dropped by (system id, epoch, seq).
+
 Any MAVLink-capable network carries it: a mesh radio, a ground network, or loopback for
 SITLs (``--swarm-listen udpin:0.0.0.0:15501 --swarm-peer udpout:10.0.0.2:15501 ...``).
 Sending never raises into the caller; a lost datagram is just a late neighbour.
@@ -26,7 +33,7 @@ import logging
 import os
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -36,18 +43,42 @@ from pymavlink import mavutil
 from swarm_common.geodesy import GeodeticFrame
 from swarm_common.payload import (
     DETECTION_NAME,
+    READINGS_NAME,
+    READINGS_PER_MESSAGE,
     PayloadDecoder,
     PayloadError,
+    Reading,
     encode_detection,
     encode_neighbours,
+    encode_readings,
 )
 
-__all__ = ["DetectionSource", "PeerDetection", "SwarmLink"]
+__all__ = ["DetectionSource", "PeerDetection", "PeerReading", "ReadingSource", "SwarmLink"]
 
 log = logging.getLogger("companion.onboard.swarm_link")
 
 DetectionSource = Callable[[], tuple[np.ndarray, float, float] | None]
 """This UAV's latest detection: ((3,) ENU position, level, time.monotonic() of it), or None."""
+
+
+ReadingSource = Callable[[], tuple[int, list[tuple[int, np.ndarray, float, float]]] | None]
+"""This UAV's search epoch and latest readings, each (seq, (3,) ENU position, mean level,
+time.monotonic() of it), oldest first; or None while there are none."""
+
+_SEEN_KEPT = 4096
+"""Sequence numbers remembered per peer's search, to drop copies of its readings."""
+
+
+class PeerReading(NamedTuple):
+    """A peer's reading (hit or miss), aged to the moment it was handed over."""
+
+    system_id: int
+    position_enu: np.ndarray
+    """(3,) mission ENU metres."""
+    level: float
+    """The mean reading."""
+    age_s: float
+    """Seconds since the reading."""
 
 
 class PeerDetection(NamedTuple):
@@ -92,6 +123,12 @@ class SwarmLink:
         self.detection_stale_s = detection_stale_s
         self._state: Callable[[], tuple[np.ndarray, np.ndarray] | None] = lambda: None
         self._detection: DetectionSource = lambda: None
+        self._readings: ReadingSource = lambda: None
+        self._seen: dict[int, tuple[int, deque[int], set[int]]] = {}
+        """Per peer: the epoch of its search and the seqs already taken (oldest first)."""
+        self._pending: deque[Reading] = deque(maxlen=_SEEN_KEPT)
+        self.readings_received = 0
+        """Peer readings taken (each once)."""
         # MAVLink 2 from the first byte (GAS_HIT is a DEBUG_FLOAT_ARRAY, a MAVLink 2 message),
         # as companion.onboard.link's connection.
         os.environ["MAVLINK20"] = "1"
@@ -145,6 +182,23 @@ class SwarmLink:
         with the positions, at ``rate_hz``, with its age then."""
         self._detection = source
 
+    def share_readings(self, source: ReadingSource) -> None:
+        """What to share for a shared belief: ``source()`` gives this UAV's search epoch and
+        latest readings (:data:`ReadingSource`); they are sent with the positions, at
+        ``rate_hz``, up to ``READINGS_PER_MESSAGE`` of them, with their ages then."""
+        self._readings = source
+
+    def new_readings(self, now: float | None = None) -> list[PeerReading]:
+        """The peers' readings heard since the last call, each once, aged to ``now``
+        (time.monotonic(); default: now)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            pending = list(self._pending)
+            self._pending.clear()
+        return [
+            PeerReading(r.system_id, r.position_enu.copy(), r.level, r.age_at(now)) for r in pending
+        ]
+
     @property
     def errors(self) -> Counter[str]:
         """Messages received and refused, by reason (``PayloadDecoder.errors``: garbage is
@@ -169,6 +223,7 @@ class SwarmLink:
             "peers_heard": len(self.peers_heard),
             "positions_received": self.received,
             "positions_sent": self.sent,
+            "readings_received": self.readings_received,
         }
 
     def close(self) -> None:
@@ -198,6 +253,7 @@ class SwarmLink:
         if state is not None and not (np.isfinite(state[0]).all() and np.isfinite(state[1]).all()):
             state = None
         hit = self._detection()
+        readings = self._readings()
         now = time.monotonic()
 
         def encode(mav: Any) -> list[Any]:
@@ -215,6 +271,18 @@ class SwarmLink:
                     self.send_errors += 1
                     if self.send_errors <= 3:
                         log.warning("detection not sent: %s", err)
+            if readings is not None and readings[1]:
+                epoch, recent = readings
+                try:
+                    rows = [
+                        (seq, pos, level, max(0.0, now - float(when)))
+                        for seq, pos, level, when in recent[-READINGS_PER_MESSAGE:]
+                    ]
+                    out.append(encode_readings(mav, epoch, rows, round(now * 1e6)))
+                except (PayloadError, TypeError, ValueError) as err:
+                    self.send_errors += 1
+                    if self.send_errors <= 3:
+                        log.warning("readings not sent: %s", err)
             return out
 
         return encode
@@ -232,6 +300,23 @@ class SwarmLink:
                     self.received += 1
                     if msg.get_type() == "ADSB_VEHICLE":
                         self._heard[int(msg.ICAO_address)] = time.monotonic()
+                for reading in self._decoder.take_readings():
+                    self._take(reading)
+
+    def _take(self, reading: Reading) -> None:
+        """Queue a peer's reading unless it is a copy of one already taken (under the lock)."""
+        epoch, order, seen = self._seen.get(reading.system_id, (-1, deque(), set()))
+        if reading.epoch != epoch:  # the peer's new search: its old numbers are done
+            epoch, order, seen = reading.epoch, deque(), set()
+            self._seen[reading.system_id] = (epoch, order, seen)
+        if reading.seq in seen:
+            return
+        seen.add(reading.seq)
+        order.append(reading.seq)
+        if len(order) > _SEEN_KEPT:
+            seen.discard(order.popleft())
+        self._pending.append(reading)
+        self.readings_received += 1
 
     def _wanted(self, msg: Any) -> bool:
         """A peer's position or detection, or garbage (for the count); not our own."""
@@ -240,6 +325,6 @@ class SwarmLink:
             return True
         if kind == "ADSB_VEHICLE":
             return int(msg.ICAO_address) != self.system_id
-        if kind == "DEBUG_FLOAT_ARRAY" and msg.name == DETECTION_NAME:
+        if kind == "DEBUG_FLOAT_ARRAY" and msg.name in (DETECTION_NAME, READINGS_NAME):
             return msg.get_srcSystem() != self.system_id
         return False

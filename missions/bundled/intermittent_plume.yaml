@@ -50,3 +50,8 @@ learning:
   warm_start: infotaxis
   learning_rate: 5.0e-5
   episodes: 300
+  # One belief for the swarm: every UAV's readings, shared in flight over the swarm link
+  # (GAS_READ), and the best model of 7 validations on 20 maps of their own (docs/results.md).
+  guided_belief: shared
+  validation_maps: 20
+  validation_period: 50

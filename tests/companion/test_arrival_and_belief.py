@@ -148,21 +148,27 @@ def test_the_belief_skips_uavs_that_are_not_live() -> None:
     assert np.allclose(before[1], before[1][0])  # still uniform
 
 
-def with_state(mission: Mission, state: str) -> Mission:
-    learning = mission.learning.model_copy(update={"state": state})
+def with_state(mission: Mission, state: str, guided_belief: str = "own") -> Mission:
+    update = {"state": state, "guided_belief": guided_belief}
+    learning = mission.learning.model_copy(update=update)
     return mission.model_copy(update={"learning": learning})
 
 
-def test_the_guided_state_ends_with_the_move_infotaxis_makes_on_the_same_belief() -> None:
-    """The guided state's last three values are the move that infotaxis (own belief, 4 m
-    cells, space-aware, its final approach) makes from the UAV's readings: an Infotaxis of
-    those settings fed the same readings holds the same belief and makes the same moves."""
-    mission = with_state(quiet("intermittent_plume"), "guided")
+@pytest.mark.parametrize("guided_belief", ["own", "shared"])
+def test_the_guided_state_ends_with_the_move_infotaxis_makes_on_the_same_belief(
+    guided_belief: str,
+) -> None:
+    """The guided state's last three values are the move that infotaxis (4 m cells,
+    space-aware, its final approach; each UAV's own belief or the swarm's) makes from the
+    UAVs' readings: an Infotaxis of those settings fed the same readings holds the same
+    belief and makes the same moves."""
+    mission = with_state(quiet("intermittent_plume"), "guided", guided_belief)
     flight = placed_flight(mission, [[8.0, 0.0, 0.0], [-25.0, 30.0, 0.0]], seed=3)
     cfg = flight.cfg
     assert cfg.state_size == cfg.n_sensors + 4 + 2 + N_SEARCH_FEATURES + N_BELIEF_FEATURES + 3
     arena = SearchArena.of(mission, cfg, rule_noise_std(cfg))
-    expert = Infotaxis(arena, mission, settings=InfotaxisSettings(belief=BeliefSettings(cells=25)))
+    settings = InfotaxisSettings(belief=BeliefSettings(cells=25))
+    expert = Infotaxis(arena, mission, settings=settings, shared=guided_belief == "shared")
     expert.reset(2)
     belief = flight.belief
     assert belief is not None
@@ -184,6 +190,53 @@ def test_the_guided_state_ends_with_the_move_infotaxis_makes_on_the_same_belief(
         np.testing.assert_allclose(obs[live, -3:], DIRECTIONS[chosen[live]], atol=1e-6)
         moves.append(chosen.copy())
     assert len({int(m[0]) for m in moves}) > 2  # it moves, and not one way only
+    assert belief.grid.probability.shape[0] == (1 if guided_belief == "shared" else 2)
+
+
+def test_a_live_copy_of_the_shared_belief_hearing_its_peers_readings_is_the_swarms() -> None:
+    """On board each companion keeps its copy of the swarm's belief: its own readings
+    through ``update``, its peer's as they come over the swarm link through ``hear``. With
+    the same wind estimate, that copy is the offline flight's one belief, and its
+    infotaxis makes the same moves."""
+    mission = with_state(quiet("intermittent_plume"), "guided", "shared")
+    # UAV 1 starts in the plume, 8 m downwind; UAV 0 far off to the side.
+    flight = placed_flight(mission, [[-20.0, 25.0, 0.0], [8.0, 0.0, 0.0]], seed=3)
+    swarm_belief = flight.belief
+    assert isinstance(swarm_belief, GuidedBelief) and swarm_belief.shared
+    copy = tracked_belief(mission, flight.cfg)
+    assert isinstance(copy, GuidedBelief)
+    copy.reset(1)
+    own = tracked_belief(with_state(mission, "guided", "own"), flight.cfg)
+    with pytest.raises(ValueError, match="not shared"):
+        own.hear(np.zeros((1, 3)), np.zeros(1))
+
+    def take_in_as_uav_0() -> None:
+        r = flight.readings
+        if flight.live[1]:  # the peer's reading, as GAS_READ gives it: where, the mean
+            copy.hear(r.positions[1:], r.gas[1:].mean(axis=1))
+        one = SearchInputs(r.gas[:1], r.positions[:1], r.wind[:1], flight.time_s, flight.live[:1])
+        copy.update(one)
+        own.update(one)
+
+    own.reset(1)
+    take_in_as_uav_0()
+    heard_hits = 0
+    for _ in range(40):
+        if not flight.live[0]:
+            break
+        np.testing.assert_allclose(copy.grid.probability, swarm_belief.grid.probability, rtol=1e-9)
+        assert copy.moves[0] == swarm_belief.moves[0]
+        np.testing.assert_allclose(
+            copy.features(flight.readings.positions[:1]),
+            swarm_belief.features(flight.readings.positions, flight.live)[:1],
+            atol=1e-12,
+        )
+        heard_hits += int(flight.live[1] and copy.grid.outcome(flight.readings.gas[1:])[0] > 0)
+        flight.step(swarm_belief.moves)
+        take_in_as_uav_0()
+    # A real stretch of flight, in which the peer's hits told UAV 0 what its own did not.
+    assert flight.t >= 20 and heard_hits >= 3
+    assert np.abs(copy.grid.probability - own.grid.probability).sum() > 0.5
 
 
 def test_the_guided_move_is_zero_for_uavs_not_live() -> None:

@@ -245,8 +245,9 @@ def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path):
     from companion.offline.experiment import SEARCH_POLICIES
 
     args = ["experiment", "search", "--out", str(tmp_path), "--workers", "1", *TINY]
-    # The intermittent plume's warm start flies 2 infotaxis episodes, not its 60.
+    # The intermittent plume's warm start flies 2 infotaxis episodes, not its 60,
     sets = ["--set", "episode.max_steps=8", "--set", "learning.warm_start_episodes=2"]
+    sets += ["--set", "learning.validation_maps=1"]  # and validates on 1 map, not 20
     assert main([*args, *sets]) == 0
 
     evaluation = rows(tmp_path / "search" / "evaluation.csv")

@@ -210,3 +210,59 @@ def test_the_belief_states_fly_live_and_the_belief_closes_in_on_the_leak(
         assert closest_approach(tmp_path / "flight.jsonl", source) <= threshold, summary
     if summary["reached_source"]:
         assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= threshold
+
+
+@pytest.mark.slow  # 20 s; the default run flies the search state live with its peers
+def test_two_companions_keep_copies_of_one_shared_belief_from_each_others_readings(
+    tmp_path: Path,
+) -> None:
+    # Two companions in the intermittent plume on the guided state's shared belief
+    # (intermittent_plume's learning.guided_belief): UAV 1 starts 8 m downwind of the leak,
+    # UAV 2 25 m off across the wind, where it reads almost nothing. Each sends every
+    # reading it takes over the swarm link (GAS_READ) and takes in the other's.
+    with running_sim("intermittent_plume", 2, seed=4) as (sim, ports, swarm_base):
+        source = np.asarray(sim.world.swarm.map.sources[0])
+        starts = [(8.0, 0.0), (0.0, 25.0)]
+        for i, (east, north) in enumerate(starts):
+            start = (float(source[0]) + east, float(source[1]) + north)
+            place(f"tcp:127.0.0.1:{ports.tcp(i)}", i + 1, start)
+        procs = []
+        for i in range(2):
+            cmd = [
+                sys.executable, "-m", "companion.cli", "fly",
+                "--connect", f"udpin:127.0.0.1:{ports.udp_client(i)}",
+                "--mission", "intermittent_plume", "--model", str(GUIDED_CHECKPOINT),
+                "--end", "hold", "--time-limit", "45",
+                "--summary", str(tmp_path / f"summary{i}.json"),
+                "--log", str(tmp_path / f"flight{i}.jsonl"),
+                "--swarm-listen", f"udpin:127.0.0.1:{swarm_base + i}",
+                "--swarm-peer", f"udpout:127.0.0.1:{swarm_base + 1 - i}",
+            ]  # fmt: skip
+            procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+        outputs = [p.communicate(timeout=150)[0].decode(errors="replace") for p in procs]
+
+    for proc, out in zip(procs, outputs, strict=True):
+        assert proc.returncode == 0, out[-2000:]
+    summaries = [json.loads((tmp_path / f"summary{i}.json").read_text()) for i in range(2)]
+    decisions = [
+        sum(
+            1
+            for line in (tmp_path / f"flight{i}.jsonl").read_text().splitlines()
+            if json.loads(line).get("event") == "decision"
+        )
+        for i in range(2)
+    ]
+    near, far = (s["search"] for s in summaries)
+    # Each took in most of the other's readings (one per decision; the rest came after it
+    # stopped, or before it started).
+    for mine, theirs in ((near, decisions[1]), (far, decisions[0])):
+        assert mine["peer_readings_used"] >= 0.5 * min(decisions), (mine, decisions)
+        assert mine["peer_readings_used"] <= theirs + 1, (mine, decisions)
+    assert all(s["swarm"]["readings_received"] > 0 for s in summaries), summaries
+    # The far UAV's belief was made mostly of the near one's hits: both copies narrowed it
+    # down to the same few cells around the leak.
+    beliefs = [near["belief"], far["belief"]]
+    assert all(b["entropy"] < 0.6 for b in beliefs), beliefs
+    means = np.array([b["mean_en"] for b in beliefs])
+    assert np.linalg.norm(means[0] - means[1]) < 4.0, beliefs
+    assert all(np.linalg.norm(m - source[:2]) < 12.0 for m in means), (beliefs, source)

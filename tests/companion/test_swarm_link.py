@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -173,3 +175,44 @@ def test_a_peers_arrival_heard_over_the_link_is_where_the_swarms_test_looks(
     assert peer_arrived(beside, near[None, :], search.peer_arrivals(), cfg)[0]
     far = held + np.array([0.0, 6.0, 0.0])
     assert not peer_arrived(beside, far[None, :], search.peer_arrivals(), cfg)[0]
+
+
+def test_every_reading_of_a_peer_is_taken_once_though_each_is_sent_many_times(
+    pair: tuple[SwarmLink, SwarmLink, int],
+) -> None:
+    # Prepare: system 1 shares its latest 8 readings at 20 Hz and takes 50 in its search
+    # 77, 10 ms apart, so each goes out in several messages; then it starts search 78.
+    one, two, _ = pair
+    lock = threading.Lock()
+    state: dict[str, Any] = {"epoch": 77, "rows": []}
+
+    def latest() -> tuple[int, list[tuple[int, np.ndarray, float, float]]] | None:
+        with lock:
+            return (state["epoch"], list(state["rows"][-8:])) if state["rows"] else None
+
+    one.share_readings(latest)
+    for seq in range(50):
+        with lock:
+            state["rows"].append(
+                (seq, np.array([seq, -seq, 10.0]), 0.1 * (seq % 4), time.monotonic())
+            )
+        time.sleep(0.01)
+    eventually("2 takes 1's 50 readings", lambda: two.readings_received >= 50)
+    time.sleep(0.3)  # more copies of the last ones go out meanwhile
+    first = two.new_readings()
+    with lock:
+        state.update(epoch=78, rows=[(0, np.array([5.0, 5.0, 9.0]), 0.7, time.monotonic())])
+    eventually("2 takes the new search's first", lambda: two.readings_received == 51)
+    second = two.new_readings()
+
+    # Assert: each of the 50 exactly once, in order, where and how strong it was; the new
+    # search's seq 0 is a new reading, not a copy of the old search's.
+    assert [r.system_id for r in first] == [1] * 50
+    np.testing.assert_array_equal([r.position_enu[0] for r in first], np.arange(50.0))
+    np.testing.assert_allclose(
+        [r.level for r in first], [0.1 * (k % 4) for k in range(50)], rtol=1e-6
+    )
+    assert all(r.age_s >= 0.0 for r in first)
+    assert len(second) == 1 and second[0].level == pytest.approx(0.7)
+    assert one.new_readings() == [] and one.readings_received == 0
+    assert two.summary()["readings_received"] == 51 and two.errors == {}
