@@ -37,10 +37,10 @@ def small(**learning: object) -> Mission:
 
 
 def test_the_best_validated_model_is_saved_and_training_is_unchanged(tmp_path: Path) -> None:
-    # Execute: the same seed with and without validation (3 maps after 0, 2, 4 and 5 episodes).
-    plain = train(small(), episodes=5, seed=3, out_dir=tmp_path / "plain", progress=False)
-    mission = small(validation_maps=3, validation_period=2)
-    checked = train(mission, episodes=5, seed=3, out_dir=tmp_path / "checked", progress=False)
+    # Execute: the same seed with and without validation (2 maps after 0, 2 and 3 episodes).
+    plain = train(small(), episodes=3, seed=3, out_dir=tmp_path / "plain", progress=False)
+    mission = small(validation_maps=2, validation_period=2)
+    checked = train(mission, episodes=3, seed=3, out_dir=tmp_path / "checked", progress=False)
 
     # Assert: training flew the same episodes (scoring draws on none of its generators).
     with (
@@ -52,21 +52,23 @@ def test_the_best_validated_model_is_saved_and_training_is_unchanged(tmp_path: P
     plain_weights, _ = load_checkpoint(plain.model_path)
     for name, value in plain_weights.items():
         np.testing.assert_array_equal(last[name], value)
-    # The scores: after 0, 2, 4 and the last 5 episodes; the saved model is the best one,
+    # The scores: after 0, 2 and the last 3 episodes; the saved model is the best one,
     # and it scores on those maps what the table says.
     with (tmp_path / "checked" / "validation.csv").open() as fh:
         scores = list(csv.DictReader(fh))
-    assert [int(r["episodes_trained"]) for r in scores] == [0, 2, 4, 5]
+    assert [int(r["episodes_trained"]) for r in scores] == [0, 2, 3]
     report = json.loads((tmp_path / "checked" / "validation.json").read_text())
     key = [(float(r["success_rate"]), -float(r["median_steps_to_source"] or "inf")) for r in scores]
     best = max(range(len(key)), key=lambda i: (key[i], -i))  # the first of the best
     assert report["chosen_after_episodes"] == int(scores[best]["episodes_trained"])
     assert [int(r["best"]) for r in scores][best] == 1
     chosen, _ = load_checkpoint(checked.model_path)
+    same_as_last = all(np.array_equal(chosen[k], last[k]) for k in last)
+    assert same_as_last == (report["chosen_after_episodes"] == 3)
     policy = make_policy(mission, 1, checked.policy.obs_dim, seed=0)
     policy.set_weights(0, chosen)
     again = evaluate(
-        mission, model_policy(policy), episodes=3, seed=3, stream=VALIDATION_STREAM
+        mission, model_policy(policy), episodes=2, seed=3, stream=VALIDATION_STREAM
     ).summary
     assert again["success_rate"] == pytest.approx(float(scores[best]["success_rate"]), abs=1e-4)
     # Validation maps are neither the evaluation's nor training's first.

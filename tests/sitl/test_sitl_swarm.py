@@ -98,6 +98,7 @@ def closest_approach(a: np.ndarray, b: np.ndarray) -> float:
     return float(d[i])
 
 
+@pytest.mark.slow  # 25-28 s; the default run flies one cold SITL and swarms on sim_vehicle
 def test_three_cold_sitls_fly_as_a_swarm_to_the_source_without_colliding(
     sitls: Callable[..., ArduSitl], tmp_path: Path
 ) -> None:
