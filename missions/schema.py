@@ -387,10 +387,10 @@ class Learning(_Section):
     """The guided state's infotaxis belief: each UAV's own, from its own readings, or the
     swarm's, from every UAV's readings (in flight each companion shares every reading
     over the swarm link, ``GAS_READ``, and keeps its copy of that belief; docs/perception.md)."""
-    warm_start: Literal["none", "infotaxis"] = "none"
-    """Offline training: start every model from a fit to infotaxis's flights (imitation of
-    its actions, the critic fitted to their returns) before PPO (none: from scratch;
-    companion.offline.warm_start)."""
+    warm_start: Literal["none", "infotaxis", "gradient"] = "none"
+    """Offline training: start every model from a fit to infotaxis's (or gradient
+    following's) flights (imitation of its actions, the critic fitted to their returns)
+    before PPO (none: from scratch; companion.offline.warm_start)."""
     warm_start_episodes: Annotated[int, Field(ge=1)] = 60
     """Infotaxis episodes flown for the warm start."""
     warm_start_epochs: Annotated[int, Field(ge=1)] = 20

@@ -176,14 +176,16 @@ def make_policy(mission: Mission, n_models: int, obs_dim: int, seed: int) -> Act
 
 
 def load_policy(path: Path, mission: Mission) -> tuple[ActorCritic, Mission]:
-    """A checkpoint as one model, and the mission with the checkpoint's state kind and
-    network shape (validated like any mission field, so a doctored header is refused)."""
+    """A checkpoint as one model, and the mission with the checkpoint's state kind, the
+    guided state's belief (own for a checkpoint from before it was recorded) and network
+    shape (validated like any mission field, so a doctored header is refused)."""
     weights, meta = load_checkpoint(path)
     try:
         obs_dim = int(meta["obs_dim"])
         data = mission.model_dump(mode="json")
         data["learning"].update(
             state=meta.get("state", "paper"),
+            guided_belief=meta.get("guided_belief", "own"),
             actor_hidden=json.loads(meta["actor_hidden"]),
             critic_hidden=json.loads(meta["critic_hidden"]),
         )

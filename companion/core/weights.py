@@ -25,11 +25,13 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: Path, weights: NamedArrays, mission: Mission, obs_dim: int) -> None:
-    """Write weights with their mission, state kind and network shape (atomically)."""
+    """Write weights with their mission, state kind (and the guided state's belief) and
+    network shape (atomically)."""
     meta = {
         "format": FORMAT,
         "mission": mission.name,
         "state": mission.learning.state,
+        "guided_belief": mission.learning.guided_belief,
         "obs_dim": str(obs_dim),
         "actor_hidden": json.dumps(list(mission.learning.actor_hidden)),
         "critic_hidden": json.dumps(list(mission.learning.critic_hidden)),

@@ -69,9 +69,14 @@ SEARCH_STATE = (
     ("learning.state", "search"),
     ("learning.reward", "progress"),
     ("learning.train_arrival", "onboard"),
+    ("learning.warm_start", "gradient"),
+    ("learning.validation_maps", 20),
+    ("learning.validation_period", 100),
 )
-"""What the wind mission defaults to (the intermittent one: the belief state), applied to
-the isotropic one."""
+"""What the wind mission defaults to (the intermittent one: the guided state), applied to
+the isotropic one, with a warm start on gradient following and the best of 11
+validations (docs/results.md: without them the learned policy took a step more than
+gradient following)."""
 
 
 def eval_policies(experiment: str) -> tuple[str, ...]:

@@ -206,7 +206,7 @@ class _Training:
         self.shared = shared = mode == "central"
         self.policy = policy = make_policy(mission, 1 if shared else n, obs_dim, seed)
         self.warm_report: dict[str, float] | None = None
-        if mission.learning.warm_start == "infotaxis":
+        if mission.learning.warm_start != "none":
             init, self.warm_report = warm_start(mission, obs_dim, seed)
             for i in range(policy.n_agents):
                 policy.set_weights(i, init)

@@ -1,4 +1,5 @@
-"""Warm start: the actor-critic imitates infotaxis before PPO trains it (``learning.warm_start``).
+"""Warm start: the actor-critic imitates a classical search before PPO trains it
+(``learning.warm_start``: ``infotaxis``, or ``gradient`` following).
 
 PPO with the paper's small batches takes hundreds of episodes to learn to follow the
 ``guided`` state's infotaxis heading, and the intermittent plume's rare hits make those
@@ -9,6 +10,9 @@ recording each live UAV's state, infotaxis's action and the learner's discounted
 by supervised learning: the actor to infotaxis's actions (cross-entropy with label
 smoothing, so PPO still explores), the critic to the returns. Every UAV's model starts from
 the fit; PPO then improves on infotaxis with the reward it optimizes (docs/perception.md).
+``gradient`` does the same with gradient following (the move best aligned with the sensed
+gradient, as ``companion evaluate --policy gradient``): in the isotropic plume, where that
+rule is all but optimal, PPO then starts from it instead of rediscovering it.
 
 The demonstration flights use their own world seed stream, so the warm start changes
 nothing else of a run. Training remains offline and simulation only (the returns need the
@@ -27,7 +31,13 @@ from companion.core.belief import BeliefSettings
 from companion.core.infotaxis import GuidedBelief, Infotaxis, InfotaxisSettings
 from companion.core.policy import ActorCritic
 from companion.core.search_policies import SearchArena, SearchInputs
-from companion.core.step import arrival_value, learner_rewards, make_policy, paid_arrivals
+from companion.core.step import (
+    arrival_value,
+    gradient_actions,
+    learner_rewards,
+    make_policy,
+    paid_arrivals,
+)
 from companion.offline.flight import Flight
 from fedserver import NamedArrays
 from missions import Mission
@@ -59,9 +69,13 @@ def _expert(mission: Mission, flight: Flight, seed: int) -> Infotaxis:
     return Infotaxis(arena, mission, seed=seed, settings=InfotaxisSettings(belief=cells))
 
 
-def demonstrations(mission: Mission, episodes: int, seed: int) -> Demonstrations:
-    """Fly ``episodes`` episodes with infotaxis on ``mission`` (new maps every episode, the
-    training arrival test) and record them."""
+def demonstrations(
+    mission: Mission, episodes: int, seed: int, expert: str = "infotaxis"
+) -> Demonstrations:
+    """Fly ``episodes`` episodes with the ``expert`` (``infotaxis`` or ``gradient``) on
+    ``mission`` (new maps every episode, the training arrival test) and record them."""
+    if expert not in ("infotaxis", "gradient"):
+        raise ValueError(f"warm start: unknown expert {expert!r}")
     rng = np.random.default_rng(np.random.SeedSequence([seed, _WARM_STREAM]))
     world = mission.world.model_copy(update={"map_change_period": 1})
     mission = mission.model_copy(update={"world": world})
@@ -77,20 +91,22 @@ def demonstrations(mission: Mission, episodes: int, seed: int) -> Demonstrations
         obs = flight.start()
         # The guided state's own infotaxis already chose; other states fly one beside.
         guided = flight.belief if isinstance(flight.belief, GuidedBelief) else None
-        expert = None
-        if guided is None:
-            expert = _expert(mission, flight, int(rng.integers(2**31)))
-            expert.reset(flight.n)
+        searcher = None
+        if expert == "infotaxis" and guided is None:
+            searcher = _expert(mission, flight, int(rng.integers(2**31)))
+            searcher.reset(flight.n)
         trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         over = False
         while not over:
-            if expert is None:
+            r = flight.readings
+            if expert == "gradient":
+                actions = gradient_actions(r.gas, flight.cfg)
+            elif searcher is None:
                 assert guided is not None
                 actions = guided.moves.copy()
             else:
-                r = flight.readings
                 inputs = SearchInputs(r.gas, r.positions, r.wind, flight.time_s, flight.live)
-                actions = expert.act(inputs)
+                actions = searcher.act(inputs)
             out = flight.step(actions)
             paid = paid_arrivals(mission.learning, out.arrived, out.arrived_true)
             rewards = learner_rewards(out.rewards, paid, worth)
@@ -159,7 +175,7 @@ def warm_start(mission: Mission, obs_dim: int, seed: int) -> tuple[NamedArrays, 
     """The warm-started weights for ``mission`` (``learning.warm_start_*``) and what the
     fit reached (demonstrations' success, samples, accuracy, value error)."""
     lc = mission.learning
-    demos = demonstrations(mission, lc.warm_start_episodes, seed)
+    demos = demonstrations(mission, lc.warm_start_episodes, seed, lc.warm_start)
     if demos.obs.shape[1] != obs_dim:
         raise ValueError(f"warm start: states of {demos.obs.shape[1]} values, expected {obs_dim}")
     policy = make_policy(mission, 1, obs_dim, seed)

@@ -5,7 +5,8 @@ import csv
 import numpy as np
 import pytest
 
-from companion.core.weights import CheckpointError, load_checkpoint, model_nbytes
+from companion.core.step import load_policy, make_policy
+from companion.core.weights import CheckpointError, load_checkpoint, model_nbytes, save_checkpoint
 from companion.offline.evaluate import evaluate, gradient_policy, model_policy, random_policy
 from companion.offline.train import CSV_FIELDS, train
 from missions import load_mission
@@ -76,6 +77,21 @@ def test_checkpoint_round_trip_and_evaluation(tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(b"\x80\x04not a checkpoint")
     with pytest.raises(CheckpointError):
         load_checkpoint(tmp_path / "bad.safetensors")
+
+
+@pytest.mark.parametrize("trained", ["own", "shared"])
+def test_a_guided_checkpoint_flies_on_the_belief_it_was_trained_on(tmp_path, trained):
+    # A checkpoint's metadata says which guided belief it learned on; the mission it is
+    # flown with says the other: the checkpoint's wins, as its state kind does.
+    trained_on = load_mission("intermittent_plume", {"learning.guided_belief": trained})
+    weights = make_policy(trained_on, 1, 41, seed=0).get_weights(0)
+    save_checkpoint(tmp_path / "m.safetensors", weights, trained_on, 41)
+    other = "own" if trained == "shared" else "shared"
+    flown_on = load_mission("intermittent_plume", {"learning.guided_belief": other})
+
+    _, mission = load_policy(tmp_path / "m.safetensors", flown_on)
+
+    assert mission.learning.state == "guided" and mission.learning.guided_belief == trained
 
 
 def test_gradient_following_beats_random_on_unseen_maps():
