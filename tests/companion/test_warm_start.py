@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from test_arrival_and_belief import placed_flight, quiet, with_state
 
@@ -13,7 +14,7 @@ from companion.core.step import arrival_value, make_policy, paid_arrivals
 from companion.core.weights import load_checkpoint
 from companion.offline.train import train
 from companion.offline.warm_start import demonstrations, fit
-from missions import Mission, mission_from_dict
+from missions import Mission, load_mission, mission_from_dict
 
 
 def short_guided(**learning: object) -> Mission:
@@ -92,3 +93,24 @@ def test_under_the_within_rule_a_stay_at_the_source_pays_before_the_test_fires()
     learning = quiet("wind_plume").learning
     assert rewards["declared"] == [-learning.reward_clip, -learning.reward_clip]
     assert rewards["within"] == [learning.arrival_reward, -learning.reward_clip]
+
+
+def test_a_warm_start_on_gradient_following_fits_its_moves() -> None:
+    # The isotropic plume on the search state: gradient following's flights, then the fit.
+    overrides = {
+        "learning.state": "search",
+        "learning.reward": "progress",
+        "learning.train_arrival": "onboard",
+        "episode.max_steps": 30,
+    }
+    mission = load_mission("paper_gas_search", overrides)
+    demos = demonstrations(mission, 2, seed=0, expert="gradient")
+    flight_moves = set(np.unique(demos.actions).tolist())
+    policy = make_policy(mission, 1, demos.obs.shape[1], seed=0)
+    torch.set_num_threads(1)  # as training runs (two threads collapse on a busy machine)
+    report = fit(policy, demos, epochs=60, seed=0)  # 106 steps: one batch an epoch
+
+    assert demos.success > 0.5 and len(flight_moves) > 3  # it finds the source, not one way
+    assert report["accuracy"] > 0.85, report
+    with pytest.raises(ValueError, match="unknown expert"):
+        demonstrations(mission, 1, seed=0, expert="cast-surge")
