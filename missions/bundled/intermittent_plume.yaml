@@ -51,7 +51,9 @@ learning:
   learning_rate: 5.0e-5
   episodes: 300
   # One belief for the swarm: every UAV's readings, shared in flight over the swarm link
-  # (GAS_READ), and the best model of 7 validations on 20 maps of their own (docs/results.md).
+  # (GAS_READ); the warm start on 120 infotaxis episodes; and the best model of 7
+  # validations on 20 maps of their own (docs/results.md).
   guided_belief: shared
+  warm_start_episodes: 120
   validation_maps: 20
   validation_period: 50
