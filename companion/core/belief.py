@@ -314,14 +314,14 @@ class TrackedBelief:
             plume = self.grid.plume.with_wind(self.grid.usable_wind(winds[i]))
             self.grid.update(int(i), plume, pos[i, :2], int(outcomes[i]))
 
-    def _probability(self, n: int) -> np.ndarray:
-        """(n, G) each UAV's belief: its own row, or the shared one."""
-        p = self.grid.probability
-        return np.broadcast_to(p[:1], (n, p.shape[1])) if self.shared else p
+    def _rows(self, n: int) -> np.ndarray:
+        """(n,) the belief row of each of n UAVs: its own, or the shared one."""
+        return np.zeros(n, dtype=np.intp) if self.shared else np.arange(n)
 
-    def _moments(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The (n, G) beliefs' means (n, 2), spreads sqrt(var_east + var_north) (n,),
-        entropies over log(cells) (n,) and most probable cells (n, 2)."""
+    def _moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every belief row's mean (rows, 2), spread sqrt(var_east + var_north) (rows,),
+        entropy over log(cells) (rows,) and most probable cell (rows, 2)."""
+        p = self.grid.probability
         cells = self.grid.cells
         mean = p @ cells
         var = p @ (cells**2) - mean**2
@@ -332,8 +332,7 @@ class TrackedBelief:
     def summary(self, row: int) -> dict[str, object]:
         """Belief ``row`` for a report: its mean and most probable cell (east, north,
         metres), its spread (m) and its entropy over log(cells)."""
-        p = self.grid.probability
-        mean, spread, entropy, mode = self._moments(p[:1] if self.shared else p)
+        mean, spread, entropy, mode = self._moments()
         row = 0 if self.shared else row
         return {
             "mean_en": np.round(mean[row], 2).tolist(),
@@ -348,8 +347,9 @@ class TrackedBelief:
         (:class:`~companion.core.infotaxis.GuidedBelief`)."""
         del live
         here = np.nan_to_num(np.asarray(positions, dtype=np.float64)[:, :2])
-        p = self._probability(here.shape[0])
-        mean, spread, entropy, mode = self._moments(p)
+        rows = self._rows(here.shape[0])
+        mean, spread, entropy, mode = (m[rows] for m in self._moments())
+        p = self.grid.probability[rows]
         cells = self.grid.cells
         near = np.linalg.norm(cells[None, :, :] - here[:, None, :], axis=2) <= self.near_radius
         return np.column_stack(

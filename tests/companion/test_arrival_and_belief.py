@@ -134,7 +134,7 @@ def test_one_outcomes_likelihood_is_the_column_of_all_outcomes() -> None:
 
 
 def test_the_belief_skips_uavs_that_are_not_live() -> None:
-    mission = quiet("intermittent_plume")
+    mission = with_state(quiet("intermittent_plume"), "belief")  # one belief per UAV
     cfg = perception_config(mission, 0.01, 1e-5)
     belief = tracked_belief(mission, cfg)
     belief.reset(2)
