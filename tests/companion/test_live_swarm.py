@@ -185,6 +185,7 @@ KILL_RUN = ("--episodes", "3", "--no-page", "--set", "federation.server.round_de
 mission's 30 s: the live companions wait for each round's model."""
 
 
+@pytest.mark.slow  # 50-68 s; the default run flies, learns and federates a live swarm
 def test_kill_9_of_a_companion_and_the_server_then_ctrl_c_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = swarm(out, *KILL_RUN)

@@ -18,10 +18,11 @@ from missions import Mission, load_mission, mission_from_dict
 
 
 def short_guided(**learning: object) -> Mission:
-    """The intermittent mission on the guided state, with short episodes."""
+    """The intermittent mission on the guided state, with short episodes (and without the
+    mission's validation: 20 maps twice a training)."""
     data = quiet("intermittent_plume").model_dump(mode="json")
     data["episode"]["max_steps"] = 40
-    data["learning"].update(state="guided", **learning)
+    data["learning"].update(state="guided", validation_maps=0, **learning)
     return mission_from_dict(data, source="test")
 
 
