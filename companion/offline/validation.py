@@ -28,7 +28,8 @@ FIELDS = ("episodes_trained", "success_rate", "median_steps_to_source", "reached
 
 
 class Validation:
-    """One training run's validation: its scores (``validation.csv``) and the best model."""
+    """One training run's validation (``validation_maps`` > 0): its scores
+    (``validation.csv``) and the best model."""
 
     def __init__(self, mission: Mission, obs_dim: int, seed: int, out_dir: Path) -> None:
         learning = mission.learning
@@ -47,12 +48,9 @@ class Validation:
         with self.path.open("w", newline="") as fh:
             csv.DictWriter(fh, fieldnames=FIELDS).writeheader()
 
-    @property
-    def enabled(self) -> bool:
-        return self.maps > 0
-
     def due(self, episodes_trained: int) -> bool:
-        return self.enabled and episodes_trained % self.period == 0
+        """A score is due after this many training episodes."""
+        return episodes_trained % self.period == 0
 
     def score(self, episodes_trained: int, weights: dict[str, np.ndarray]) -> dict[str, object]:
         """Fly ``weights`` on the validation maps; keep them if they are the best yet."""
