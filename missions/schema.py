@@ -332,6 +332,15 @@ class Episode(_Section):
     off): a UAV also declares arrival when the posterior probability that the source lies
     within 0.9 th_succ of it, from the hits of its last 30 readings, reaches this
     (companion.core.likelihood_arrival, docs/perception.md)."""
+    arrival_likelihood_readings: Literal["own", "swarm"] = "own"
+    """The readings the likelihood arrival test weighs: ``own``, the UAV's last 30;
+    ``swarm``, those and each other UAV's last 30 (in flight, shared over the swarm link
+    as GAS_READ, docs/payload.md)."""
+    concentration_arrival: bool = True
+    """The concentration test (a mean reading at the arrival level) declares arrival;
+    false leaves arrival to the likelihood test (and the swarm's, if on). In an
+    intermittent plume one reading reaches the level by chance metres from the source
+    (docs/perception.md)."""
     end_on_collision: bool = True
     """A UAV that collides is out for the rest of the episode (crashed)."""
 
@@ -589,6 +598,17 @@ class Mission(_Section):
             raise ValueError(
                 "episode.arrival_likelihood: the likelihood arrival test needs "
                 f"world.plume.model intermittent (its Poisson hits), not {self.world.plume.model}"
+            )
+        ep = self.episode
+        if not (ep.concentration_arrival or ep.arrival_likelihood or ep.peer_arrival_fraction):
+            raise ValueError(
+                "episode.concentration_arrival: false leaves no on-board arrival test; "
+                "set episode.arrival_likelihood (or episode.peer_arrival_fraction)"
+            )
+        if ep.arrival_likelihood_readings == "swarm" and not ep.arrival_likelihood:
+            raise ValueError(
+                "episode.arrival_likelihood_readings: swarm needs the likelihood arrival "
+                "test on (episode.arrival_likelihood > 0)"
             )
         if self.episode.speed > self.safety.max_speed:
             raise ValueError(

@@ -65,6 +65,8 @@ class LikelihoodArrival:
                 f"got {plume.model}"
             )
         self.probability = mission.episode.arrival_likelihood
+        self.pooled = mission.episode.arrival_likelihood_readings == "swarm"
+        """Weigh every UAV's kept readings (``arrival_likelihood_readings: swarm``)."""
         if not self.probability > 0:
             raise ValueError("episode.arrival_likelihood: 0 turns the likelihood test off")
         self.per_hit = plume.hit_rate * plume.sample_time_s
@@ -81,14 +83,34 @@ class LikelihoodArrival:
         self.reset(0)
 
     def reset(self, n: int) -> None:
-        """A new episode for n UAVs: nothing counted."""
+        """A new episode for n UAVs: nothing counted, nothing heard."""
         self.wind.reset(n)
         self._positions = np.full((n, WINDOW, 3), np.nan)
         self._hits = np.zeros((n, WINDOW))
         self._next = np.zeros(n, dtype=np.int64)
+        self._heard: dict[int, tuple[np.ndarray, np.ndarray, list[int]]] = {}
+
+    def hear(self, peer: int, position: np.ndarray, level: float, sensors: int) -> None:
+        """In flight, with pooled readings: peer ``peer``'s reading (its mean ``level`` over
+        ``sensors`` sensors, at ENU ``position``), kept among that peer's last ``WINDOW``
+        as the offline flight keeps every UAV's."""
+        if not self.pooled:
+            raise ValueError(
+                "LikelihoodArrival.hear: peers' readings are weighed only with "
+                "episode.arrival_likelihood_readings swarm"
+            )
+        if peer not in self._heard:
+            self._heard[peer] = (np.full((WINDOW, 3), np.nan), np.zeros(WINDOW), [0])
+        positions, hits, nxt = self._heard[peer]
+        slot = nxt[0] % WINDOW
+        positions[slot] = position
+        hits[slot] = max(0.0, round(float(level) * sensors * self.per_hit))
+        nxt[0] += 1
 
     def update(self, obs: SearchInputs) -> np.ndarray:
-        """Take in the live UAVs' readings; (n,) bool: the test fired for that UAV now."""
+        """Take in the live UAVs' readings; (n,) bool: the test fired for that UAV now.
+        Every UAV's reading is kept before any is tested, so pooled, each weighs the
+        others' of this step too."""
         winds = self.wind.update(obs)
         gas = np.asarray(obs.gas, dtype=np.float64)
         positions = np.asarray(obs.positions, dtype=np.float64)
@@ -99,6 +121,7 @@ class LikelihoodArrival:
             self._positions[i, slot] = positions[i]
             self._hits[i, slot] = max(0.0, round(float(gas[i].sum()) * self.per_hit))
             self._next[i] += 1
+        for i in np.flatnonzero(live):
             if gas[i].mean() >= self.gate:
                 mass = self.mass_near(int(i), positions[i], winds[i], gas.shape[1])
                 fired[i] = mass >= self.probability
@@ -107,8 +130,7 @@ class LikelihoodArrival:
     def mass_near(self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int) -> float:
         """The posterior probability that the source lies within 0.9 th_succ of ``here``,
         from UAV ``row``'s kept readings."""
-        kept = np.isfinite(self._positions[row, :, 0])
-        taken, hits = self._positions[row, kept], self._hits[row, kept]
+        taken, hits = self._kept(row)
         sources = here[None, :] + self.grid
         rel = taken[:, None, :] - sources[None, :, :]  # (readings, cells, 3)
         distance = np.maximum(np.linalg.norm(rel, axis=2), _MIN_DISTANCE)
@@ -120,6 +142,19 @@ class LikelihoodArrival:
         log_like = (hits[:, None] * np.log(rate) - rate).sum(axis=0)
         posterior = log_like - logsumexp(log_like)
         return float(np.exp(logsumexp(posterior[self.near])))
+
+
+    def _kept(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """(m, 3) positions and (m,) hits the test weighs for UAV ``row``: its own kept
+        readings, and pooled, every other UAV's and every heard peer's."""
+        if not self.pooled:
+            positions, hits = self._positions[row], self._hits[row]
+        else:
+            heard = list(self._heard.values())
+            positions = np.concatenate([self._positions.reshape(-1, 3)] + [h[0] for h in heard])
+            hits = np.concatenate([self._hits.reshape(-1)] + [h[1] for h in heard])
+        kept = np.isfinite(positions[:, 0])
+        return positions[kept], hits[kept]
 
 
 def likelihood_arrival(mission: Mission, arrival_concentration: float) -> LikelihoodArrival | None:

@@ -66,6 +66,9 @@ class PerceptionConfig:
     """Range of the ranging sensor; the proximity feature is 0 beyond it."""
     arrival_concentration: float = 1.0
     """On-board arrival test: mean reading at or above this declares arrival."""
+    concentration_arrival: bool = True
+    """Whether that test declares arrival (``episode.concentration_arrival``); the level
+    still scales the gas features and the swarm's test."""
     detection_level: float = 0.0
     """Mean reading above which the UAV has detected gas (the search state's memory)."""
     reward_clip: float = 0.1
@@ -219,8 +222,10 @@ def progress_reward(
 
 
 def onboard_arrived(gas: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
-    """On-board arrival test from the readings alone: mean reading >= arrival level (n,)."""
-    return np.asarray(gas, dtype=np.float64).mean(axis=1) >= cfg.arrival_concentration
+    """On-board arrival test from the readings alone: mean reading >= arrival level (n,);
+    never, where the mission turns it off (``episode.concentration_arrival``)."""
+    mean = np.asarray(gas, dtype=np.float64).mean(axis=1)
+    return (mean >= cfg.arrival_concentration) & cfg.concentration_arrival
 
 
 def peer_arrived(

@@ -56,6 +56,7 @@ def perception_config(
         state=mission.learning.state,
         ranging_range=mission.sensors.ranging_range,
         arrival_concentration=arrival_concentration,
+        concentration_arrival=mission.episode.concentration_arrival,
         detection_level=detection_level,
         reward_clip=mission.learning.reward_clip,
         collision_reward=mission.learning.collision_reward,

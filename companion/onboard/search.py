@@ -116,6 +116,9 @@ class LiveSearch:
         self.first_detection_s: float | None = None
         self.shared_belief = isinstance(belief, GuidedBelief) and belief.shared
         """The guided state's shared belief: readings go out and come in (GAS_READ)."""
+        self.pooled_likelihood = likelihood is not None and likelihood.pooled
+        """The likelihood test weighs the swarm's readings (GAS_READ) too."""
+        self.shares_readings = self.shared_belief or self.pooled_likelihood
         self._readings_lock = threading.Lock()
         self._recent: deque[tuple[int, np.ndarray, float, float]] = deque(
             maxlen=READINGS_PER_MESSAGE
@@ -123,7 +126,7 @@ class LiveSearch:
         self._new_search()
         if swarm is not None:
             swarm.share_detections(self.strongest)
-            if self.shared_belief:
+            if self.shares_readings:
                 swarm.share_readings(self.recent_readings)
 
     def _new_search(self) -> None:
@@ -134,7 +137,8 @@ class LiveSearch:
             self._recent.clear()
         self._search_wall = time.monotonic()
         self.peer_readings_used = 0
-        """Peers' readings taken into the shared belief in this search."""
+        """Peers' readings taken in (the shared belief, the pooled likelihood test) in this
+        search."""
 
     def reset(self) -> None:
         """A new search: nothing remembered."""
@@ -156,17 +160,25 @@ class LiveSearch:
                 return None
             return self._epoch, list(self._recent)
 
-    def _hear_peers(self, belief: GuidedBelief) -> None:
-        """The peers' readings of this search into the shared belief."""
+    def _hear_peers(self, sensors: int) -> None:
+        """The peers' readings of this search into the shared belief and the pooled
+        likelihood test (each peer reading of ``sensors`` sensors, as this UAV's)."""
         if self.swarm is None:
             return
         now = time.monotonic()
         heard = [r for r in self.swarm.new_readings(now) if now - r.age_s >= self._search_wall]
-        if heard:
-            belief.hear(
+        if not heard:
+            return
+        if self.shared_belief:
+            assert isinstance(self.belief, GuidedBelief)
+            self.belief.hear(
                 np.array([r.position_enu for r in heard]), np.array([r.level for r in heard])
             )
-            self.peer_readings_used += len(heard)
+        if self.pooled_likelihood:
+            assert self.likelihood is not None
+            for r in heard:
+                self.likelihood.hear(r.system_id, r.position_enu, r.level, sensors)
+        self.peer_readings_used += len(heard)
 
     def take_in(self, gas: np.ndarray, tel: Telemetry, t_s: float) -> None:
         """Take in the (1, k) readings at ``tel``'s position, ``t_s`` vehicle seconds into
@@ -189,16 +201,15 @@ class LiveSearch:
             return
         known = np.array([tel.pos_enu is not None])
         inputs = SearchInputs(np.asarray(gas, dtype=np.float64), pos, self._wind, t_s, known)
-        if self.belief is not None:
-            if self.shared_belief:
-                assert isinstance(self.belief, GuidedBelief)
-                self._hear_peers(self.belief)
-            self.belief.update(inputs)
-            if self.shared_belief and tel.pos_enu is not None:
+        if self.shares_readings:
+            self._hear_peers(gas.shape[1])
+            if tel.pos_enu is not None:
                 level = float(np.mean(gas))
                 with self._readings_lock:
                     self._recent.append((self._seq, pos[0].copy(), level, time.monotonic()))
                     self._seq += 1
+        if self.belief is not None:
+            self.belief.update(inputs)
         if self.likelihood is not None:
             self.likely_arrived = bool(self.likelihood.update(inputs)[0])
 
@@ -268,7 +279,7 @@ class LiveSearch:
             "strongest_level": float(mem.best_level[0]) if detected else None,
             "peer_detections_used": self.peer_detections_used,
             "first_peer_detection_s": self.first_peer_detection_s,
-            "peer_readings_used": self.peer_readings_used if self.shared_belief else None,
+            "peer_readings_used": self.peer_readings_used if self.shares_readings else None,
         }
 
 

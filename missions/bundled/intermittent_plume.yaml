@@ -31,11 +31,15 @@ sensors:
   noise_variance: 0.1
 episode:
   max_steps: 150
-  peer_arrival_fraction: 0.9  # the swarm's arrival test (docs/perception.md)
-  # The likelihood arrival test: declared where the hits place the source within 0.9 th_succ
-  # with probability 0.9. The concentration test alone misses most UAVs that come within
-  # th_succ across the wind or below the source (docs/perception.md).
+  # Arrival by the likelihood test alone: declared where the swarm's hits and misses (each
+  # UAV's last 30 readings, shared in flight as GAS_READ) place the source within 0.9
+  # th_succ with probability 0.9. The concentration test (and the swarm's, built on it)
+  # misses most UAVs that come within th_succ across the wind or below the source, and a
+  # single reading reaches its level by chance 3-4 m away (docs/perception.md).
+  concentration_arrival: false
+  peer_arrival_fraction: 0.0
   arrival_likelihood: 0.9
+  arrival_likelihood_readings: swarm
 # Beyond the paper (docs/perception.md): the guided state (the search state's wind, memory
 # of detections and the swarm's shared ones, a summary of the UAV's belief over where the
 # source is, and the move its own infotaxis would make), the progress reward, training's

@@ -198,7 +198,9 @@ def test_a_live_copy_of_the_shared_belief_hearing_its_peers_readings_is_the_swar
     through ``update``, its peer's as they come over the swarm link through ``hear``. With
     the same wind estimate, that copy is the offline flight's one belief, and its
     infotaxis makes the same moves."""
-    mission = with_state(quiet("intermittent_plume"), "guided", "shared")
+    # The flight this test was written on: arrival also by concentration and the swarm's.
+    tests = {"concentration_arrival": True, "peer_arrival_fraction": 0.9}
+    mission = with_state(quiet("intermittent_plume", **tests), "guided", "shared")
     # UAV 1 starts in the plume, 8 m downwind; UAV 0 far off to the side.
     flight = placed_flight(mission, [[-20.0, 25.0, 0.0], [8.0, 0.0, 0.0]], seed=3)
     swarm_belief = flight.belief
@@ -317,11 +319,12 @@ def test_the_likelihood_test_stays_quiet_in_the_plume_far_downwind() -> None:
 
 def test_the_likelihood_test_of_a_swarm_is_each_uavs_own() -> None:
     """Offline the flight runs one test for the swarm; a live companion runs its own for
-    its UAV: the same readings give the same verdicts."""
+    its UAV: on its own readings (``arrival_likelihood_readings: own``) the same readings
+    give the same verdicts."""
     angles = np.linspace(0.0, 2 * np.pi, 25)
     near = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(25)])
     far = near + np.array([12.0, 0.0, 0.0])
-    mission = quiet("intermittent_plume")
+    mission = quiet("intermittent_plume", arrival_likelihood_readings="own")
     source = np.array([0.0, 0.0, mission.world.sources[0].height])
     plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
     offsets = perception_config(mission, 1.0).sensor_offsets
@@ -361,6 +364,85 @@ def test_the_likelihood_test_of_a_swarm_is_each_uavs_own() -> None:
 
     assert np.array_equal(np.array(together), np.array(apart))
     assert np.array(together)[:, 0].any()
+
+
+def test_pooled_the_swarms_test_is_a_live_test_that_hears_its_peers_readings() -> None:
+    """``arrival_likelihood_readings: swarm``: the offline test weighs both UAVs' readings
+    for each; a live companion's test, hearing its peer's readings (as GAS_READ brings
+    them, mean levels) before its own, weighs the same and gives the same verdicts. The
+    peer's readings matter: the UAV's own alone give other masses."""
+    angles = np.linspace(0.0, 2 * np.pi, 25)
+    near = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(25)])
+    mission = quiet("intermittent_plume", arrival_likelihood_readings="swarm")
+    own_mission = quiet("intermittent_plume", arrival_likelihood_readings="own")
+    source = np.array([0.0, 0.0, mission.world.sources[0].height])
+    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
+    offsets = perception_config(mission, 1.0).sensor_offsets
+    level = arrival_concentration(plume, source, 2.7)
+    swarm_test, own_test = LikelihoodArrival(mission, level), LikelihoodArrival(own_mission, level)
+    live = [LikelihoodArrival(mission, level) for _ in range(2)]
+    swarm_test.reset(2)
+    own_test.reset(2)
+    for test in live:
+        test.reset(1)
+    rng = np.random.default_rng(5)
+    wind = np.tile([*mission.world.plume.wind, 0.0], (2, 1))
+    together, apart, pooled, alone = [], [], [], []
+    for t in range(25):
+        # UAV 1 circles on the other side of the source, 4 m across the wind from UAV 0.
+        here = source + np.stack([near[t], near[t] * [1.0, -1.0, 1.0]])
+        gas = np.stack([plume.sample(h + offsets, rng) for h in here])
+        inputs = SearchInputs(gas, here, wind, float(t), np.ones(2, bool))
+        together.append(swarm_test.update(inputs).tolist())
+        own_test.update(inputs)
+        verdicts = []
+        for i, test in enumerate(live):
+            peer = 1 - i
+            test.hear(7 + peer, here[peer], float(gas[peer].mean()), gas.shape[1])
+            one = SearchInputs(
+                gas[i : i + 1], here[i : i + 1], wind[i : i + 1], float(t), np.ones(1, bool)
+            )
+            verdicts.append(bool(test.update(one)[0]))
+        apart.append(verdicts)
+        pooled.append(swarm_test.mass_near(0, here[0], wind[0, :2], gas.shape[1]))
+        alone.append(own_test.mass_near(0, here[0], wind[0, :2], gas.shape[1]))
+        np.testing.assert_allclose(
+            live[0].mass_near(0, here[0], wind[0, :2], gas.shape[1]), pooled[-1], atol=1e-9
+        )
+
+    assert together == apart
+    assert np.array(together).any()
+    assert np.max(np.abs(np.array(pooled) - np.array(alone))) > 0.05
+
+
+def test_peers_readings_are_refused_by_a_test_of_the_uavs_own() -> None:
+    mission = quiet("intermittent_plume", arrival_likelihood_readings="own")
+    test = LikelihoodArrival(mission, 1.0)
+    with pytest.raises(ValueError, match="arrival_likelihood_readings"):
+        test.hear(2, np.zeros(3), 1.0, 12)
+
+
+@pytest.mark.parametrize("by_concentration", [True, False])
+def test_a_reading_at_the_arrival_level_declares_only_with_the_concentration_test(
+    by_concentration: bool,
+) -> None:
+    """At the source the mean reading is above the arrival level: the concentration test
+    declares at once, offline and live; turned off, neither does on that reading (the
+    likelihood test, with one reading, is not yet sure)."""
+    mission = quiet("wind_plume", concentration_arrival=by_concentration, peer_arrival_fraction=0.9)
+    flight = placed_flight(mission, [[0.0, 0.0, 0.0]])
+    assert flight.readings.gas.mean() >= flight.cfg.arrival_concentration
+    assert flight.declared.tolist() == [by_concentration]
+    link = MavlinkLink("udpin:127.0.0.1:0", mission)  # a real link, never connected
+    try:
+        agent = Agent(link, mission, FlyOptions(decision_period_s=1.0))
+        gas = flight.readings.gas
+        here = flight.readings.positions[0]
+        tel = replace(FLYING, pos_enu=here, gas=gas[0], wind=None)
+        _, arrived = agent.observe(LiveReadings(gas, np.zeros((1, 3)), np.full(1, 20.0)), tel)
+    finally:
+        link.close()
+    assert arrived is by_concentration
 
 
 def test_the_likelihood_test_is_refused_for_a_plume_without_hits() -> None:

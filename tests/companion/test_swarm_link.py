@@ -13,13 +13,17 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from telemetryhelpers import FLYING
 
+from companion.core.likelihood_arrival import LikelihoodArrival
 from companion.core.perception import peer_arrived
+from companion.core.search_policies import SearchInputs
 from companion.core.step import perception_config
 from companion.onboard.search import LiveSearch, arrival_level, live_detection_level
 from companion.onboard.swarm_link import SwarmLink
@@ -27,6 +31,7 @@ from missions import load_mission
 from sim_vehicle.mavlink import free_base
 from swarm_common.geodesy import GeodeticFrame
 from swarm_common.payload import DEBUG_ARRAY_LENGTH, DETECTION_ARRAY_ID
+from swarm_common.plume import make_plume
 
 FRAME = GeodeticFrame(lat=36.3725, lon=127.3620, alt=60.0)
 RATE_HZ = 20.0
@@ -216,3 +221,58 @@ def test_every_reading_of_a_peer_is_taken_once_though_each_is_sent_many_times(
     assert len(second) == 1 and second[0].level == pytest.approx(0.7)
     assert one.new_readings() == [] and one.readings_received == 0
     assert two.summary()["readings_received"] == 51 and two.errors == {}
+
+
+def test_the_pooled_likelihood_test_weighs_the_readings_its_peer_sent(
+    pair: tuple[SwarmLink, SwarmLink, int],
+) -> None:
+    # Prepare: two companions' searches in the intermittent plume with the likelihood test
+    # on the swarm's readings (the bundled default) and no belief state: they still send
+    # and take in readings (GAS_READ), for the test alone. They circle the source on
+    # either side, 4 m apart across the wind.
+    one, two, _ = pair
+    mission = load_mission("intermittent_plume")
+    assert mission.episode.arrival_likelihood_readings == "swarm"
+    arrival = arrival_level(mission)
+    cfg = perception_config(mission, arrival, live_detection_level(mission, arrival))
+    since = lambda wall: time.monotonic() - wall  # noqa: E731
+    searches = [
+        LiveSearch(cfg, link, since, 10.0, None, LikelihoodArrival(mission, arrival))
+        for link in (one, two)
+    ]
+    offline = LikelihoodArrival(mission, arrival)
+    offline.reset(2)
+    source = np.array([0.0, 0.0, mission.world.sources[0].height])
+    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
+    rng = np.random.default_rng(5)
+    wind = np.array([*mission.world.plume.wind, 0.0])
+    angles = np.linspace(0.0, 2 * np.pi, 20)
+    circle = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(20)])
+
+    # Execute: each step UAV 1 takes its reading, UAV 2 waits for it over the link, then
+    # takes its own; the offline test takes both.
+    masses = []
+    for t in range(20):
+        here = source + np.stack([circle[t], circle[t] * [1.0, -1.0, 1.0]])
+        gas = np.stack([plume.sample(h + cfg.sensor_offsets, rng) for h in here])
+        for i, search in enumerate(searches):
+            if i == 1:
+                eventually(f"2 hears 1's reading {t}", lambda t=t: two.readings_received > t)
+            tel = replace(FLYING, pos_enu=here[i], wind=wind, wind_wall=time.monotonic())
+            search.take_in(gas[i : i + 1], tel, float(t))
+        offline.update(SearchInputs(gas, here, np.tile(wind, (2, 1)), float(t), np.ones(2, bool)))
+        live_test = searches[1].likelihood
+        assert live_test is not None
+        masses.append(
+            (
+                live_test.mass_near(0, here[1], wind[:2], cfg.n_sensors),
+                offline.mass_near(1, here[1], wind[:2], cfg.n_sensors),
+            )
+        )
+
+    # Assert: UAV 2 took in all 20 of UAV 1's readings, and its test weighed what the
+    # offline test weighs for it (positions and levels cross the link in float32).
+    assert searches[1].peer_readings_used == 20
+    assert searches[1].summary()["peer_readings_used"] == 20
+    np.testing.assert_allclose(np.array(masses)[:, 0], np.array(masses)[:, 1], atol=1e-4)
+    assert np.array(masses).max() > 0.1  # the test had something to weigh

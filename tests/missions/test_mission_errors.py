@@ -252,6 +252,18 @@ SCHEMA_MISTAKES = [
         ("9.0 exceeds safety.max_speed 5.0",),
     ),
     (
+        "no on-board arrival test left",
+        "episode:\n  concentration_arrival: false\n",
+        "episode.concentration_arrival",
+        ("leaves no on-board arrival test", "episode.arrival_likelihood"),
+    ),
+    (
+        "the swarm's readings without the likelihood test",
+        "episode:\n  arrival_likelihood_readings: swarm\n",
+        "episode.arrival_likelihood_readings",
+        ("needs the likelihood arrival test on",),
+    ),
+    (
         "empty layer widths",
         "learning:\n  actor_hidden: []\n",
         "learning.actor_hidden",
