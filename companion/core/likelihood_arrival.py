@@ -20,6 +20,11 @@ mass within 0.9 th_succ of it reaches the mission's probability.
 The flat local prior makes it a test of "the source is here rather than a few metres
 away". A source far outside the grid puts its mass on the grid's edge, not near the UAV.
 
+With ``episode.arrival_likelihood_readings: swarm`` the test weighs every UAV's last
+``WINDOW`` readings, not only the UAV's own: offline those of the flight's other rows, in
+flight those its peers sent (GAS_READ, :meth:`LikelihoodArrival.hear`, kept per peer as
+the offline flight keeps each row). The gate stays on the UAV's own reading.
+
 Measured on the intermittent checkpoint (belief state) and 30 unseen maps, greedy:
 success rose from 36% to 57% at probability 0.9 (51% at 0.8, 49% at 0.7), the share of
 UAVs declared from 38% to 59%, and 92% of the declared were truly within th_succ (91%
@@ -142,7 +147,6 @@ class LikelihoodArrival:
         log_like = (hits[:, None] * np.log(rate) - rate).sum(axis=0)
         posterior = log_like - logsumexp(log_like)
         return float(np.exp(logsumexp(posterior[self.near])))
-
 
     def _kept(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         """(m, 3) positions and (m,) hits the test weighs for UAV ``row``: its own kept
