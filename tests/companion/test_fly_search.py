@@ -34,9 +34,9 @@ world.map_change_period=1`` (seed 0), before the mission took up both and the sw
 test; 37% success on unseen maps, the best of the belief-state runs (docs/results.md)."""
 GUIDED_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_guided.safetensors"
 """The guided state on the swarm's shared belief: ``companion train --mission
-intermittent_plume --seed 0 --set learning.warm_start_episodes=60`` (the warm start on 60
-infotaxis episodes, 300 episodes of PPO, the best of 7 validations; 85.3% success on
-unseen maps, docs/results.md)."""
+intermittent_plume --seed 0`` (the warm start on 120 infotaxis episodes, 300 episodes of
+PPO, the best of 7 validations, arrival by the likelihood test on the swarm's readings;
+89.3% success on unseen maps, docs/results.md)."""
 SPEEDUP = 5.0
 MISSION = "wind_plume"
 STARTS = ((-5.0, 3.0), (-42.0, 22.0))
