@@ -34,6 +34,8 @@ the level, did no better (48% at 0.7) at six times the cost.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 from scipy.special import logsumexp
 
@@ -93,7 +95,8 @@ class LikelihoodArrival:
         self._positions = np.full((n, WINDOW, 3), np.nan)
         self._hits = np.zeros((n, WINDOW))
         self._next = np.zeros(n, dtype=np.int64)
-        self._heard: dict[int, tuple[np.ndarray, np.ndarray, list[int]]] = {}
+        self._heard: dict[int, deque[tuple[np.ndarray, float]]] = {}
+        """In flight, each peer's last ``WINDOW`` readings: (ENU position, hits)."""
 
     def hear(self, peer: int, position: np.ndarray, level: float, sensors: int) -> None:
         """In flight, with pooled readings: peer ``peer``'s reading (its mean ``level`` over
@@ -104,13 +107,9 @@ class LikelihoodArrival:
                 "LikelihoodArrival.hear: peers' readings are weighed only with "
                 "episode.arrival_likelihood_readings swarm"
             )
-        if peer not in self._heard:
-            self._heard[peer] = (np.full((WINDOW, 3), np.nan), np.zeros(WINDOW), [0])
-        positions, hits, nxt = self._heard[peer]
-        slot = nxt[0] % WINDOW
-        positions[slot] = position
-        hits[slot] = max(0.0, round(float(level) * sensors * self.per_hit))
-        nxt[0] += 1
+        hits = max(0.0, round(float(level) * sensors * self.per_hit))
+        kept = self._heard.setdefault(peer, deque(maxlen=WINDOW))
+        kept.append((np.asarray(position, dtype=np.float64), hits))
 
     def update(self, obs: SearchInputs) -> np.ndarray:
         """Take in the live UAVs' readings; (n,) bool: the test fired for that UAV now.
@@ -154,9 +153,11 @@ class LikelihoodArrival:
         if not self.pooled:
             positions, hits = self._positions[row], self._hits[row]
         else:
-            heard = list(self._heard.values())
-            positions = np.concatenate([self._positions.reshape(-1, 3)] + [h[0] for h in heard])
-            hits = np.concatenate([self._hits.reshape(-1)] + [h[1] for h in heard])
+            heard = [reading for kept in self._heard.values() for reading in kept]
+            positions = np.concatenate(
+                [self._positions.reshape(-1, 3), np.array([p for p, _ in heard]).reshape(-1, 3)]
+            )
+            hits = np.concatenate([self._hits.reshape(-1), np.array([h for _, h in heard])])
         kept = np.isfinite(positions[:, 0])
         return positions[kept], hits[kept]
 
