@@ -148,7 +148,7 @@ class Detection:
 @dataclass(frozen=True)
 class Reading:
     """One gas reading another UAV shared (``DEBUG_FLOAT_ARRAY`` "GAS_READ"): a hit or a
-    miss, for a shared belief."""
+    miss, for a shared belief or the likelihood test on the swarm's readings."""
 
     system_id: int
     """Who read it: the MAVLink header's system id of the sender."""

@@ -16,10 +16,12 @@ gives the peers' latest ones, aged to now, less those older than ``detection_sta
 Garbage and malformed messages are counted (``errors``), never raised.
 
 With ``share_readings`` (the guided state's shared belief, ``learning.guided_belief:
-shared``) each companion also sends every reading its UAV takes, hit or miss, as
-``DEBUG_FLOAT_ARRAY`` "GAS_READ": its latest ``READINGS_PER_MESSAGE`` readings in every
-message, numbered within the search (an epoch drawn for each search, a seq from 0), so a
-reading goes out several times and one lost datagram loses none. ``new_readings`` gives each
+shared``, or the likelihood arrival test on the swarm's readings,
+``episode.arrival_likelihood_readings: swarm``) each companion also sends every reading
+its UAV takes, hit or miss, as ``DEBUG_FLOAT_ARRAY`` "GAS_READ": its latest
+``READINGS_PER_MESSAGE`` readings in every message, numbered within the search (an epoch
+drawn for each search, a seq from 0), so a reading goes out several times and one lost
+datagram loses none. ``new_readings`` gives each
 peer reading once: copies are dropped by (system id, epoch, seq).
 
 Any MAVLink-capable network carries it: a mesh radio, a ground network, or loopback for
