@@ -114,6 +114,17 @@ class ArduSitl:
         """pymavlink URL of a serial port."""
         return f"tcp:127.0.0.1:{self.port(serial)}"
 
+    def wait_listening(self, serial: int, timeout: float = 60.0) -> None:
+        """Wait until a serial port listens. SERIAL1 and SERIAL2 open only once SERIAL0's
+        first client has connected and the boot goes on."""
+        end = time.monotonic() + timeout
+        while not _listening(self.port(serial)):
+            if time.monotonic() > end:
+                raise RuntimeError(
+                    f"SITL -I{self.instance}: port {self.port(serial)} never listened"
+                )
+            time.sleep(0.05)
+
     def mavsdk_url(self, serial: int = 0) -> str:
         return f"tcpout://127.0.0.1:{self.port(serial)}"
 

@@ -157,6 +157,9 @@ def test_an_operator_override_on_the_sitl_stops_the_commanding_for_good(
         stderr=subprocess.PIPE,
         text=True,
     )  # fmt: skip
+    # SERIAL1 listens once the companion (SERIAL0's first client, a few seconds of imports)
+    # has connected: connecting at once raced it.
+    sitl.wait_listening(1)
     gcs = mavutil.mavlink_connection(sitl.url(1), source_system=255, autoreconnect=False)
     try:
         gcs.wait_heartbeat(timeout=30)
