@@ -306,6 +306,8 @@ def _evaluation_rows(
                     for e in r["evaluation"]
                     if e["policy"] == policy and math.isclose(e["noise"], noise)
                 ]
+                if not found:
+                    continue  # a setting that leaves the baselines to another
                 steps = [s for e in found for s in e["steps_to_source"]]
                 succ_m, succ_se = _mean_se(e["success_rate"] for e in found)
                 coll_m, _ = _mean_se(e["collision_rate"] for e in found)

@@ -93,7 +93,7 @@ def execute_all(specs: Sequence[RunSpec], opts: SweepOptions) -> None:
 
 def _cost(spec: RunSpec) -> float:
     """Rough relative cost of a run: agent-episodes, plus the evaluation's flights."""
-    policies = len(eval_policies(spec.experiment))
+    policies = len(eval_policies(spec.experiment, spec.setting))
     flights = spec.episodes + 2 * len(EVAL_NOISES) * policies * spec.eval_episodes // 5
     return float(flights * (spec.setting.n_agents + 2))
 
@@ -257,8 +257,9 @@ def _evaluate_run(
             "random": lambda: random_policy(spec.seed),
             "cast-surge": lambda: search_policy("cast-surge", spec.seed),
             "infotaxis": lambda: search_policy("infotaxis", spec.seed),
+            "infotaxis-shared": lambda: search_policy("infotaxis", spec.seed, shared=True),
         }
-        for label in eval_policies(spec.experiment):
+        for label in eval_policies(spec.experiment, spec.setting):
             decide = deciders[label]()
             res = evaluate(
                 eval_mission,

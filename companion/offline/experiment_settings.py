@@ -62,8 +62,16 @@ DEFAULT_SEEDS = {name: (1 if name == "fig6" else 3) for name in (*EXPERIMENTS, *
 EVAL_NOISES = (0.0, 0.1, 0.4)
 """Sensor noise variances the baselines are evaluated at (0.1 is the paper mission's)."""
 EVAL_POLICIES = ("FRL model", "gradient", "random")
-SEARCH_POLICIES = ("FRL model", "gradient", "cast-surge", "infotaxis", "random")
-"""The ``search`` experiment's policies: the learned one and every baseline."""
+SEARCH_POLICIES = (
+    "FRL model",
+    "gradient",
+    "cast-surge",
+    "infotaxis",
+    "infotaxis-shared",
+    "random",
+)
+"""The ``search`` experiment's policies: the learned one and every baseline (infotaxis with
+each UAV's own belief, and with one belief for the swarm: ``--shared-belief``)."""
 SEARCH_MISSIONS = {"wind": "wind_plume", "intermittent": "intermittent_plume"}
 SEARCH_STATE = (
     ("learning.state", "search"),
@@ -79,9 +87,13 @@ validations (docs/results.md: without them the learned policy took a step more t
 gradient following)."""
 
 
-def eval_policies(experiment: str) -> tuple[str, ...]:
-    """The policies an experiment's unseen-map evaluation flies."""
-    return SEARCH_POLICIES if experiment == "search" else EVAL_POLICIES
+def eval_policies(experiment: str, setting: Setting | None = None) -> tuple[str, ...]:
+    """The policies an experiment's unseen-map evaluation flies (for ``setting``: only the
+    learned one where the setting leaves the baselines to another on the same maps)."""
+    policies = SEARCH_POLICIES if experiment == "search" else EVAL_POLICIES
+    if setting is not None and not setting.baselines:
+        return policies[:1]
+    return policies
 
 
 WIND_MISSION = "wind_plume"
@@ -118,6 +130,9 @@ class Setting:
     """A mission other than the sweep's base (the baselines' wind plume)."""
     evaluate: bool = False
     """Also fly unseen maps with the trained model and the baselines (``baselines``)."""
+    baselines: bool = True
+    """With ``evaluate``: the baselines too. Off where another setting of the sweep flies
+    them on the same maps (the same mission and seeds: they do not depend on training)."""
 
 
 def settings(name: str) -> list[Setting]:
@@ -161,7 +176,7 @@ def settings(name: str) -> list[Setting]:
     if name == "search":
         return [
             Setting("isotropic", evaluate=True),
-            Setting("isotropic-search", SEARCH_STATE, evaluate=True),
+            Setting("isotropic-search", SEARCH_STATE, evaluate=True, baselines=False),
             *(Setting(k, mission=m, evaluate=True) for k, m in SEARCH_MISSIONS.items()),
         ]
     if name == "byzantine":
@@ -293,5 +308,5 @@ def _key(
     }
     if experiment == "search" and setting.evaluate:
         # Its evaluation flies more policies than the baselines': not the same run.
-        what["policies"] = list(SEARCH_POLICIES)
+        what["policies"] = list(eval_policies(experiment, setting))
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]

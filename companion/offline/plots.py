@@ -211,11 +211,13 @@ def plot_baselines(rows: Sequence[dict[str, object]], out: Path, title: str, dpi
     noises = sorted({float(str(r["noise"])) for r in rows})
     fig, axes = plt.subplots(2, len(plumes), figsize=(5.5 * len(plumes), 7), squeeze=False)
     width = 0.8 / len(policies)
-    colors = ["tab:blue", "tab:orange", "tab:gray", "tab:green"]
+    colors = ["tab:blue", "tab:orange", "tab:gray", "tab:green", "tab:purple", "tab:brown"]
     for col, plume in enumerate(plumes):
         ax_s, ax_b = axes[0][col], axes[1][col]
         for k, policy in enumerate(policies):
             sel = [r for r in rows if r["plume"] == plume and r["policy"] == policy]
+            if not sel:
+                continue  # a policy this plume's evaluation did not fly
             sel.sort(key=lambda r: float(str(r["noise"])))
             x = np.arange(len(noises)) + (k - (len(policies) - 1) / 2) * width
             succ = [float(str(r["success_rate"])) for r in sel]

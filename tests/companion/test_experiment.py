@@ -251,10 +251,16 @@ def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path):
     assert main([*args, *sets]) == 0
 
     evaluation = rows(tmp_path / "search" / "evaluation.csv")
-    plumes = {"isotropic", "isotropic-search", "wind", "intermittent"}
-    assert {r["plume"] for r in evaluation} == plumes
+    plumes = {"isotropic", "wind", "intermittent"}
+    assert {r["plume"] for r in evaluation} == {*plumes, "isotropic-search"}
     assert {r["policy"] for r in evaluation} == set(SEARCH_POLICIES)
-    assert len(evaluation) == len(plumes) * len(EVAL_NOISES) * len(SEARCH_POLICIES)
+    assert "infotaxis-shared" in SEARCH_POLICIES
+    # isotropic-search flies the isotropic maps again with its own model only: the
+    # baselines do not depend on training, and "isotropic" flies them there.
+    learned = [r for r in evaluation if r["plume"] == "isotropic-search"]
+    assert {r["policy"] for r in learned} == {"FRL model"}
+    assert len(learned) == len(EVAL_NOISES)
+    assert len(evaluation) == (len(plumes) * len(SEARCH_POLICIES) + 1) * len(EVAL_NOISES)
     shares = [float(r["never_detected"]) for r in evaluation]
     assert all(0.0 <= v <= 1.0 for v in shares)
     for png in (tmp_path / "search" / "search.png", tmp_path / "search" / "search_episodes.png"):
