@@ -11,7 +11,7 @@ are the classical plume searches of ``companion.core.search_policies`` (docs/bas
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -163,7 +163,15 @@ def evaluate(
         declared_true=declared_true,
         episode_collision=ep_coll,
         summary={
-            **summarize(success, collided, steps, declared, declared_true, ep_coll),
+            **summarize(
+                success,
+                collided,
+                steps,
+                declared,
+                declared_true,
+                ep_coll,
+                limit=mission.episode.max_steps,
+            ),
             # UAVs whose mean reading never reached the detection level (docs/plume.md).
             "never_detected_rate": float(1.0 - np.concatenate(rows["detected"]).mean()),
         },
@@ -177,10 +185,21 @@ def summarize(
     declared: np.ndarray,
     declared_true: np.ndarray,
     episode_collision: np.ndarray,
+    limit: int | None = None,
 ) -> dict[str, Any]:
-    """The JSON summary: rates, and distributions as quantiles."""
+    """The JSON summary: rates, and distributions as quantiles.
+
+    ``median_steps_to_source`` counts the UAVs that reached the source. Between policies
+    that reach it for different shares of their UAVs that is not like for like, so with
+    ``limit`` (the episode's ``max_steps``) the summary also gives
+    ``median_steps_all``: every UAV, a successful one at its steps to the source and any
+    other at the limit (as if it had found the source as the episode ended).
+    """
     reached = steps[steps >= 0]
     quantiles = (0.1, 0.25, 0.5, 0.75, 0.9)
+    extra: dict[str, Any] = {}
+    if limit is not None and success.size:
+        extra["median_steps_all"] = median_steps_all(steps[success], int(success.size), limit)
     return {
         "uavs": int(success.size),
         "episodes": int(episode_collision.size),
@@ -197,7 +216,17 @@ def summarize(
         # and overall, how often the on-board test and the true-distance test agree at the end.
         "arrival_test_precision": float(declared_true[declared].mean()) if declared.any() else None,
         "arrival_agreement": float((declared == success).mean()),
+        **extra,
     }
+
+
+def median_steps_all(success_steps: Sequence[int] | np.ndarray, uavs: int, limit: int) -> float:
+    """The median steps over ``uavs`` UAVs: the successful ones' ``success_steps``, every
+    other UAV at ``limit``."""
+    found = np.asarray(success_steps, dtype=float)
+    if found.size > uavs:
+        raise ValueError(f"{found.size} successful UAVs of {uavs}")
+    return float(np.median(np.concatenate([found, np.full(uavs - found.size, float(limit))])))
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 from collections.abc import Iterable, Sequence
@@ -143,7 +144,7 @@ _EVALUATED = ("baselines", "search")
 
 def _write_baselines(folder: Path, name: str, eval_episodes: int, records: Records) -> list[str]:
     """evaluation.csv and the figure of the unseen-map evaluation; its lines of summary.md."""
-    eval_rows = _evaluation_rows(records, eval_policies(name))
+    eval_rows = _evaluation_rows(records, eval_policies(name), eval_episodes)
     _write_csv(
         folder / "evaluation.csv",
         [{k: v for k, v in r.items() if k != "steps"} for r in eval_rows],
@@ -294,9 +295,17 @@ def _summary_row(
 
 
 def _evaluation_rows(
-    records: dict[str, list[dict[str, Any]]], policies: Sequence[str]
+    records: dict[str, list[dict[str, Any]]], policies: Sequence[str], eval_episodes: int
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
+    limits = {
+        (r["mission"], json.dumps(r["overrides"], sort_keys=True)): 0
+        for recs in records.values()
+        for r in recs
+    }
+    for mission_name, overrides in limits:
+        mission = load_mission(mission_name, json.loads(overrides))
+        limits[mission_name, overrides] = mission.episode.max_steps
     for label, recs in records.items():
         for noise in EVAL_NOISES:
             for policy in policies:
@@ -309,6 +318,13 @@ def _evaluation_rows(
                 if not found:
                     continue  # a setting that leaves the baselines to another
                 steps = [s for e in found for s in e["steps_to_source"]]
+                all_steps = [
+                    s
+                    for r in recs
+                    for e in r["evaluation"]
+                    if e["policy"] == policy and math.isclose(e["noise"], noise)
+                    for s in _steps_or_limit(e, r, eval_episodes, limits)
+                ]
                 succ_m, succ_se = _mean_se(e["success_rate"] for e in found)
                 coll_m, _ = _mean_se(e["collision_rate"] for e in found)
                 never = [
@@ -331,10 +347,28 @@ def _evaluation_rows(
                         "median_steps": float(np.median(steps)) if steps else float("nan"),
                         "steps_q25": float(np.quantile(steps, 0.25)) if steps else float("nan"),
                         "steps_q75": float(np.quantile(steps, 0.75)) if steps else float("nan"),
+                        "median_steps_all": float(np.median(all_steps)),
                         "steps": steps,
                     }
                 )
     return rows
+
+
+def _steps_or_limit(
+    entry: dict[str, Any],
+    record: dict[str, Any],
+    eval_episodes: int,
+    limits: dict[tuple[str, str], int],
+) -> list[float]:
+    """One evaluation's UAVs: the successful ones' steps to the source, the others at the
+    episode's ``max_steps`` (records from before evaluations kept ``uavs`` and
+    ``max_steps``: the run's plan and mission say them)."""
+    uavs = int(entry.get("uavs", eval_episodes * int(record["n_agents"])))
+    limit = entry.get("max_steps")
+    if limit is None:
+        limit = limits[record["mission"], json.dumps(record["overrides"], sort_keys=True)]
+    found = [float(s) for s in entry["steps_to_source"]]
+    return found + [float(limit)] * (uavs - len(found))
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:

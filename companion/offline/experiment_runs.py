@@ -277,6 +277,8 @@ def _evaluate_run(
                     "collision_rate": res.summary["collision_rate"],
                     "never_detected_rate": res.summary.get("never_detected_rate"),
                     "steps_to_source": [int(s) for s in steps if s >= 0],
+                    "uavs": int(res.success.size),
+                    "max_steps": eval_mission.episode.max_steps,
                 }
             )
     return rows

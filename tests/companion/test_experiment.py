@@ -2,6 +2,7 @@
 results with any number of workers, and one-line errors. No test asserts a learning result."""
 
 import csv
+import json
 import sys
 
 import pytest
@@ -263,8 +264,24 @@ def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path):
     assert len(evaluation) == (len(plumes) * len(SEARCH_POLICIES) + 1) * len(EVAL_NOISES)
     shares = [float(r["never_detected"]) for r in evaluation]
     assert all(0.0 <= v <= 1.0 for v in shares)
+    for r in evaluation:  # failures count at the limit (episode.max_steps=8 here)
+        whole = float(r["median_steps_all"])
+        if float(r["success_rate"]) == 0.0:
+            assert whole == 8.0
+        else:
+            assert float(r["median_steps"]) <= whole <= 8.0
     for png in (tmp_path / "search" / "search.png", tmp_path / "search" / "search_episodes.png"):
         assert png.is_file() and png.stat().st_size > 1000
+
+    # Records written before evaluations kept "uavs" and "max_steps" give the same table:
+    # the run's plan and mission say them.
+    for record_path in (tmp_path / "search" / "runs").glob("*/run.json"):
+        record = json.loads(record_path.read_text())
+        for entry in record.get("evaluation", []):
+            del entry["uavs"], entry["max_steps"]
+        record_path.write_text(json.dumps(record))
+    assert main([*args, *sets]) == 0
+    assert rows(tmp_path / "search" / "evaluation.csv") == evaluation
 
 
 def test_the_search_experiment_trains_each_plume_for_its_missions_episodes(tmp_path):

@@ -7,7 +7,13 @@ import pytest
 
 from companion.core.step import load_policy, make_policy
 from companion.core.weights import CheckpointError, load_checkpoint, model_nbytes, save_checkpoint
-from companion.offline.evaluate import evaluate, gradient_policy, model_policy, random_policy
+from companion.offline.evaluate import (
+    evaluate,
+    gradient_policy,
+    median_steps_all,
+    model_policy,
+    random_policy,
+)
 from companion.offline.train import CSV_FIELDS, train
 from missions import load_mission
 
@@ -101,3 +107,22 @@ def test_gradient_following_beats_random_on_unseen_maps():
     assert grad["success_rate"] > 0.6 > rand["success_rate"] + 0.3
     # The on-board test declares only UAVs that truly are near the source.
     assert grad["arrival_test_precision"] > 0.9
+
+
+def test_the_median_over_every_uav_counts_a_failure_at_the_episode_limit():
+    # Median steps over the UAVs that found the source flatter a policy that finds it for
+    # few: random finds it for almost none, so its median over every UAV is the limit.
+    mission = load_mission("quick")
+    limit = mission.episode.max_steps
+    grad = evaluate(mission, gradient_policy(), episodes=10, seed=0)
+    rand = evaluate(mission, random_policy(0), episodes=10, seed=0)
+    for res in (grad, rand):
+        found = np.sort(res.steps_to_source[res.success]).astype(float)
+        whole = np.concatenate([found, np.full(res.success.size - found.size, float(limit))])
+        assert res.summary["median_steps_all"] == float(np.median(whole))
+    assert rand.summary["median_steps_all"] == limit
+    assert grad.summary["median_steps_all"] < limit
+    assert median_steps_all([10, 20, 30], 5, 100) == 30.0
+    assert median_steps_all([10, 20, 30], 3, 100) == 20.0
+    with pytest.raises(ValueError, match="4 successful UAVs of 3"):
+        median_steps_all([1, 2, 3, 4], 3, 100)
