@@ -18,6 +18,7 @@ from companion.core.search_policies import (
     SearchInputs,
     SearchPolicy,
     make_search_policy,
+    noise_floor,
 )
 from companion.core.step import perception_config
 from companion.offline.evaluate import evaluate, search_policy
@@ -216,3 +217,24 @@ def test_evaluate_flies_the_search_baselines_from_the_command_line(name, capsys)
     assert summary["uavs"] == 3
     for key in ("success_rate", "collision_rate", "median_steps_to_source"):
         assert key in summary
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_without_sensor_noise_the_baselines_still_find_the_source(name):
+    # At noise 0 every change of a reading was significant to cast-and-surge and
+    # infotaxis's likelihood had no width: on the wind plume they found the source for 12%
+    # and 67% of their UAVs (20 maps). Their noise is now floored (noise_floor).
+    mission = load_mission("wind_plume", {"sensors.noise_variance": 0.0})
+    summary = evaluate(mission, search_policy(name, 0), episodes=6, seed=0).summary
+    assert summary["success_rate"] >= 0.8
+
+
+def test_the_noise_floor_is_below_every_bundled_missions_noise():
+    # So at the missions' noise (variance 0.1) the floor changes nothing.
+    for name in ("wind_plume", "intermittent_plume", "paper_gas_search", "quick"):
+        mission = load_mission(name)
+        swarm = Swarm(mission, np.random.default_rng(0), n_agents=3)
+        swarm.reset()
+        m = swarm.map
+        cfg = perception_config(mission, m.arrival_concentration, m.detection_level)
+        assert m.noise_std > 1.5 * noise_floor(cfg), name
