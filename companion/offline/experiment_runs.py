@@ -91,11 +91,32 @@ def execute_all(specs: Sequence[RunSpec], opts: SweepOptions) -> None:
             raise RuntimeError(f"{spec.folder}: run did not complete")
 
 
+_POLICY_COST = {"infotaxis": 3.0, "infotaxis-shared": 3.0}
+"""An infotaxis flight's cost over a learned or rule policy's (its belief and planning)."""
+
+
 def _cost(spec: RunSpec) -> float:
-    """Rough relative cost of a run: agent-episodes, plus the evaluation's flights."""
-    policies = len(eval_policies(spec.experiment, spec.setting))
-    flights = spec.episodes + 2 * len(EVAL_NOISES) * policies * spec.eval_episodes // 5
-    return float(flights * (spec.setting.n_agents + 2))
+    """Rough relative cost of a run: its flights (training, the warm start's demonstrations,
+    validations and the evaluation), each by its steps, its UAVs and what it plans with.
+
+    Only the order of runs uses it (the longest first, so that no worker is left alone
+    with one at the end): on the search experiment the intermittent plume's run takes
+    twice a wind run's, and it came last."""
+    mission = load_mission(spec.mission, dict(spec.overrides))
+    learning = mission.learning
+    planning = 3.0 if learning.state in ("belief", "guided") else 1.0
+    flights = spec.episodes * planning
+    if learning.warm_start == "infotaxis":
+        flights += learning.warm_start_episodes * _POLICY_COST["infotaxis"]
+    elif learning.warm_start == "gradient":
+        flights += learning.warm_start_episodes
+    validations = spec.episodes // learning.validation_period + 2
+    flights += learning.validation_maps * validations * planning
+    evaluated = {"FRL model": planning}
+    for policy in eval_policies(spec.experiment, spec.setting):
+        weight = evaluated.get(policy, _POLICY_COST.get(policy, 1.0))
+        flights += len(EVAL_NOISES) * spec.eval_episodes * weight
+    return float(flights * mission.episode.max_steps * (spec.setting.n_agents + 2))
 
 
 def _bar(total: int, opts: SweepOptions) -> tqdm[Any]:
