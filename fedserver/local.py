@@ -66,24 +66,26 @@ class LocalServer:
     def start(self) -> LocalServer:
         """Start the process and wait until it listens; ``RuntimeError`` with its log if not."""
         self.state_dir.parent.mkdir(parents=True, exist_ok=True)
-        ready = Path(tempfile.mkdtemp(prefix="fedserver-ready-")) / "ready.json"
-        log = self.log_path.open("ab")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen(
-            [*self.command, *self.args, "--ready-file", str(ready)],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
-        log.close()
-        deadline = time.monotonic() + self.startup_timeout_s
-        while not ready.exists():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                tail = self.log_path.read_text(errors="replace")[-2000:]
-                raise RuntimeError(f"fedserver did not start:\n{tail}")
-            time.sleep(0.05)
-        self.urls = list(json.loads(ready.read_text())["urls"])
+        # The ready file's folder goes once the file is read (they piled up in /tmp).
+        with tempfile.TemporaryDirectory(prefix="fedserver-ready-") as folder:
+            ready = Path(folder) / "ready.json"
+            log = self.log_path.open("ab")
+            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            self.proc = subprocess.Popen(
+                [*self.command, *self.args, "--ready-file", str(ready)],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
+            log.close()
+            deadline = time.monotonic() + self.startup_timeout_s
+            while not ready.exists():
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    self.stop()
+                    tail = self.log_path.read_text(errors="replace")[-2000:]
+                    raise RuntimeError(f"fedserver did not start:\n{tail}")
+                time.sleep(0.05)
+            self.urls = list(json.loads(ready.read_text())["urls"])
         return self
 
     @property

@@ -364,3 +364,15 @@ def test_the_compact_wire_format_goes_both_ways(serve: ServerFactory) -> None:
     assert model is not None and model.version == 1
     np.testing.assert_allclose(model.arrays["actor.weight"], local["actor.weight"], rtol=1e-3)
     assert client.bytes_sent == len(encode_wire(local, "f16z"))
+
+
+def test_starting_a_server_leaves_no_folder_behind(serve: ServerFactory) -> None:
+    # Every start made a temporary folder for the ready file and left it (846 piled up in
+    # /tmp over a few sessions of tests).
+    import tempfile
+
+    before = set(Path(tempfile.gettempdir()).glob("fedserver-ready-*"))
+    server = serve()
+    assert server.url.startswith("http://127.0.0.1:")
+    server.stop()
+    assert set(Path(tempfile.gettempdir()).glob("fedserver-ready-*")) <= before
