@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -369,8 +370,6 @@ def test_the_compact_wire_format_goes_both_ways(serve: ServerFactory) -> None:
 def test_starting_a_server_leaves_no_folder_behind(serve: ServerFactory) -> None:
     # Every start made a temporary folder for the ready file and left it (846 piled up in
     # /tmp over a few sessions of tests).
-    import tempfile
-
     before = set(Path(tempfile.gettempdir()).glob("fedserver-ready-*"))
     server = serve()
     assert server.url.startswith("http://127.0.0.1:")
