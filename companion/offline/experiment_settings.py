@@ -81,10 +81,10 @@ SEARCH_STATE = (
     ("learning.validation_maps", 20),
     ("learning.validation_period", 100),
 )
-"""What the wind mission defaults to (the intermittent one: the guided state), applied to
-the isotropic one, with a warm start on gradient following and the best of 11
-validations (docs/results.md: without them the learned policy took a step more than
-gradient following)."""
+"""The search state (the wind mission's default until 2026-12-22; both plume missions now
+default to the guided state), applied to the isotropic one, with a warm start on gradient
+following and the best of 11 validations (docs/results.md: without them the learned
+policy took a step more than gradient following)."""
 
 
 def eval_policies(experiment: str, setting: Setting | None = None) -> tuple[str, ...]:

@@ -22,12 +22,27 @@ sensors:
   noise_variance: 0.1
 episode:
   max_steps: 120
-  # The swarm's arrival test: near a peer's arrival, 0.9 of the arrival level declares it
-  # (docs/perception.md; measured in docs/results.md).
-  peer_arrival_fraction: 0.9
-# Beyond the paper (docs/perception.md): the search state (wind, a memory of detections, the
-# swarm's shared ones), the progress reward, and training's arrival by the on-board test.
+  # The swarm's arrival test (near a peer's arrival, a share of the arrival level declares
+  # it) is off: at 0.9 it declared UAVs just outside th_succ, 3-8% of every policy's
+  # declarations (docs/results.md). The concentration test alone declared none falsely.
+  peer_arrival_fraction: 0.0
+# Beyond the paper (docs/perception.md): the guided state (wind, a memory of detections and
+# the swarm's shared ones, a summary of the swarm's belief over where the source is, and the
+# move infotaxis would make on it), the progress reward, training's arrival by the on-board
+# test paid only where it is true, and a warm start: the models first imitate infotaxis,
+# then PPO trains them at a sixth of the paper's learning rate; the best model of 7
+# validations on 20 maps of their own is the one saved. The intermittent plume's recipe:
+# on this plume it beat every baseline where the search state (its default before
+# 2026-12-22) fell below infotaxis with a shared belief (docs/results.md).
 learning:
-  state: search
+  state: guided
   reward: progress
   train_arrival: onboard
+  arrival_paid: within
+  warm_start: infotaxis
+  learning_rate: 5.0e-5
+  episodes: 300
+  guided_belief: shared
+  warm_start_episodes: 120
+  validation_maps: 20
+  validation_period: 50

@@ -288,20 +288,21 @@ def test_the_search_experiment_trains_each_plume_for_its_missions_episodes(tmp_p
     from companion.offline.experiment import SweepOptions, plan
 
     by_plume = {s.setting.label: s.episodes for s in plan("search", SweepOptions(out=tmp_path))}
-    # The intermittent recipe trains 300 episodes (learning.episodes), the others 1000.
-    assert by_plume["intermittent"] == 300
-    assert {v for k, v in by_plume.items() if k != "intermittent"} == {1000}
+    # The guided recipe (intermittent and wind) trains 300 episodes (learning.episodes), the
+    # isotropic ones 1000.
+    assert by_plume["intermittent"] == by_plume["wind"] == 300
+    assert by_plume["isotropic"] == by_plume["isotropic-search"] == 1000
     asked = plan("search", SweepOptions(out=tmp_path, episodes=7))
     assert {s.episodes for s in asked} == {7}
 
 
 def test_the_search_experiment_starts_its_longest_run_first(tmp_path):
     # The intermittent plume's run (120 infotaxis demonstrations, 8 validations, the guided
-    # state's planning, infotaxis twice in the evaluation) takes about twice a wind run's:
-    # started last, it left one worker alone with it at the end.
+    # state's planning, infotaxis twice in the evaluation) is the longest: started last,
+    # it left one worker alone with it at the end.
     from companion.offline.experiment import SweepOptions, plan
     from companion.offline.experiment_runs import _cost
 
     order = sorted(plan("search", SweepOptions(out=tmp_path, seeds=1)), key=_cost, reverse=True)
-    assert [s.setting.label for s in order][:2] == ["intermittent", "wind"]
+    assert order[0].setting.label == "intermittent"
     assert order[-1].setting.label == "isotropic-search"  # it flies only its own model

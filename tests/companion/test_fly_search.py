@@ -120,6 +120,7 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
             sys.executable, "-m", "companion.cli", "fly",
             "--connect", f"udpin:127.0.0.1:{ports.udp_client(i)}",
             "--mission", MISSION, "--model", str(CHECKPOINT), "--end", "hold",
+            "--set", "episode.peer_arrival_fraction=0.9",  # the checkpoint's; now off
             "--time-limit", "120", "--summary", str(tmp_path / f"summary{i}.json"),
             "--log", str(tmp_path / f"flight{i}.jsonl"),
             "--swarm-listen", f"udpin:127.0.0.1:{swarm_base + i}",
