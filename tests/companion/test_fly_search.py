@@ -37,6 +37,10 @@ GUIDED_CHECKPOINT = Path(__file__).parent.parent / "data" / "intermittent_guided
 intermittent_plume --seed 0`` (the warm start on 120 infotaxis episodes, 300 episodes of
 PPO, the best of 7 validations, arrival by the likelihood test on the swarm's readings;
 89.3% success on unseen maps, docs/results.md)."""
+WIND_GUIDED_CHECKPOINT = Path(__file__).parent.parent / "data" / "wind_guided.safetensors"
+"""wind_plume's default recipe since 2026-12-22: ``companion train --mission wind_plume
+--seed 0`` (the guided state on the swarm's shared belief, the intermittent plume's
+recipe, the swarm's arrival test off; 99.3% success on unseen maps, docs/results.md)."""
 SPEEDUP = 5.0
 MISSION = "wind_plume"
 STARTS = ((-5.0, 3.0), (-42.0, 22.0))
@@ -159,6 +163,42 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
     assert upwind["peer_detections_used"] > 0
     if upwind["first_detection_s"] is not None:
         assert upwind["first_peer_detection_s"] <= upwind["first_detection_s"]
+
+
+@pytest.mark.slow  # 11-14 s; the default run flies the search state live with its peers
+def test_two_companions_fly_the_wind_plumes_default_recipe_to_the_source(
+    server: Any, tmp_path: Path
+) -> None:
+    # wind_plume's defaults flown live: the guided state on the swarm's shared belief. The
+    # downwind UAV starts in the plume, the upwind one where there is no gas: its copy of
+    # the belief is made of the other's readings (GAS_READ), its wind is the autopilot's.
+    sim, ports, swarm_base = server
+    procs = []
+    for i in range(2):
+        cmd = [
+            sys.executable, "-m", "companion.cli", "fly",
+            "--connect", f"udpin:127.0.0.1:{ports.udp_client(i)}",
+            "--mission", MISSION, "--model", str(WIND_GUIDED_CHECKPOINT), "--end", "hold",
+            "--time-limit", "90", "--summary", str(tmp_path / f"summary{i}.json"),
+            "--log", str(tmp_path / f"flight{i}.jsonl"),
+            "--swarm-listen", f"udpin:127.0.0.1:{swarm_base + i}",
+            "--swarm-peer", f"udpout:127.0.0.1:{swarm_base + 1 - i}",
+        ]  # fmt: skip
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+    outputs = [p.communicate(timeout=150)[0].decode(errors="replace") for p in procs]
+    for proc, out in zip(procs, outputs, strict=True):
+        assert proc.returncode == 0, out[-2000:]
+    source = np.asarray(sim.world.swarm.map.sources[0])
+    threshold = load_mission(MISSION).episode.success_threshold
+    summaries = [json.loads((tmp_path / f"summary{i}.json").read_text()) for i in range(2)]
+    for i, s in enumerate(summaries):
+        assert s["search"]["wind_enu"] is not None, s
+        assert closest_approach(tmp_path / f"flight{i}.jsonl", source) <= threshold, s
+        if s["reached_source"]:
+            assert np.linalg.norm(np.asarray(s["arrived_position_enu"]) - source) <= threshold
+    upwind = summaries[1]["search"]
+    assert upwind["peer_readings_used"] > 0, upwind
+    assert upwind["belief"]["entropy"] < 0.6, upwind
 
 
 @pytest.mark.slow  # 6.5 s; the default run flies the learned search and belief states live

@@ -219,7 +219,10 @@ def test_evaluate_flies_the_search_baselines_from_the_command_line(name, capsys)
         assert key in summary
 
 
-@pytest.mark.parametrize("name", POLICIES)
+@pytest.mark.parametrize(
+    "name",
+    ["cast-surge", pytest.param("infotaxis", marks=pytest.mark.slow)],  # 18 s
+)
 def test_without_sensor_noise_the_baselines_still_find_the_source(name):
     # At noise 0 every change of a reading was significant to cast-and-surge and
     # infotaxis's likelihood had no width: on the wind plume they found the source for 12%
