@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import os
@@ -298,33 +299,20 @@ def _evaluation_rows(
     records: dict[str, list[dict[str, Any]]], policies: Sequence[str], eval_episodes: int
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
-    limits = {
-        (r["mission"], json.dumps(r["overrides"], sort_keys=True)): 0
-        for recs in records.values()
-        for r in recs
-    }
-    for mission_name, overrides in limits:
-        mission = load_mission(mission_name, json.loads(overrides))
-        limits[mission_name, overrides] = mission.episode.max_steps
     for label, recs in records.items():
         for noise in EVAL_NOISES:
             for policy in policies:
-                found = [
-                    e
+                runs = [
+                    (r, e)
                     for r in recs
                     for e in r["evaluation"]
                     if e["policy"] == policy and math.isclose(e["noise"], noise)
                 ]
-                if not found:
+                if not runs:
                     continue  # a setting that leaves the baselines to another
+                found = [e for _, e in runs]
                 steps = [s for e in found for s in e["steps_to_source"]]
-                all_steps = [
-                    s
-                    for r in recs
-                    for e in r["evaluation"]
-                    if e["policy"] == policy and math.isclose(e["noise"], noise)
-                    for s in _steps_or_limit(e, r, eval_episodes, limits)
-                ]
+                all_steps = [s for r, e in runs for s in _steps_or_limit(e, r, eval_episodes)]
                 succ_m, succ_se = _mean_se(e["success_rate"] for e in found)
                 coll_m, _ = _mean_se(e["collision_rate"] for e in found)
                 never = [
@@ -355,10 +343,7 @@ def _evaluation_rows(
 
 
 def _steps_or_limit(
-    entry: dict[str, Any],
-    record: dict[str, Any],
-    eval_episodes: int,
-    limits: dict[tuple[str, str], int],
+    entry: dict[str, Any], record: dict[str, Any], eval_episodes: int
 ) -> list[float]:
     """One evaluation's UAVs: the successful ones' steps to the source, the others at the
     episode's ``max_steps`` (records from before evaluations kept ``uavs`` and
@@ -366,9 +351,14 @@ def _steps_or_limit(
     uavs = int(entry.get("uavs", eval_episodes * int(record["n_agents"])))
     limit = entry.get("max_steps")
     if limit is None:
-        limit = limits[record["mission"], json.dumps(record["overrides"], sort_keys=True)]
+        limit = _max_steps(record["mission"], json.dumps(record["overrides"], sort_keys=True))
     found = [float(s) for s in entry["steps_to_source"]]
     return found + [float(limit)] * (uavs - len(found))
+
+
+@functools.lru_cache(maxsize=64)
+def _max_steps(mission: str, overrides: str) -> int:
+    return load_mission(mission, json.loads(overrides)).episode.max_steps
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:

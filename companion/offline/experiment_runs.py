@@ -100,8 +100,8 @@ def _cost(spec: RunSpec) -> float:
     validations and the evaluation), each by its steps, its UAVs and what it plans with.
 
     Only the order of runs uses it (the longest first, so that no worker is left alone
-    with one at the end): on the search experiment the intermittent plume's run takes
-    twice a wind run's, and it came last."""
+    with one at the end): on the search experiment the intermittent plume's run is the
+    longest, and it came last."""
     mission = load_mission(spec.mission, dict(spec.overrides))
     learning = mission.learning
     planning = 3.0 if learning.state in ("belief", "guided") else 1.0
