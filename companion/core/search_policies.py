@@ -333,10 +333,9 @@ def rule_noise_std(cfg: PerceptionConfig) -> float:
 
 
 def noise_floor(cfg: PerceptionConfig) -> float:
-    """The least noise standard deviation the baselines assume for one reading: the mean
-    of one reading of a sensor, 3 of whose standard deviations are 1/1000 of the arrival
-    level (the auto detection level's floor), so below every bundled mission's noise at
-    variance 0.1."""
+    """The least noise standard deviation the baselines assume for one reading: a third of
+    the auto detection level's floor (1/1000 of the arrival level), so 1/3000 of the
+    arrival level, below every bundled mission's noise at variance 0.1."""
     return DETECTION_ARRIVAL_FRACTION * cfg.arrival_concentration / DETECTION_NOISE_SIGMAS
 
 
@@ -360,9 +359,8 @@ def make_search_policy(
     if noise_std is None:
         noise_std = rule_noise_std(cfg)
     # The strategies' tests are scaled by the noise; without any (noise 0) every change is
-    # significant and infotaxis's likelihood is degenerate. So never below the noise of a
-    # reading of k sensors whose mean's 3 standard deviations would be the detection
-    # level's floor, 1/1000 of the arrival level (docs/baselines.md).
+    # significant and infotaxis's likelihood has no width: so never below the floor
+    # (docs/baselines.md).
     noise_std = max(noise_std, noise_floor(cfg))
     arena = SearchArena.of(mission, cfg, noise_std)
     # Imported here, not at the top: both strategies build on this module's parts.
