@@ -157,10 +157,10 @@ def test_garbage_and_malformed_detections_are_counted_and_receiving_goes_on(
 def test_a_peers_arrival_heard_over_the_link_is_where_the_swarms_test_looks(
     pair: tuple[SwarmLink, SwarmLink, int],
 ) -> None:
-    # Prepare: system 2's search (wind_plume: the swarm's test at 0.9 of the level) and
+    # Prepare: system 2's search (wind_plume with the swarm's test at 0.9 of the level) and
     # system 1 sharing, first, a detection below the arrival level.
     one, two, _ = pair
-    mission = load_mission("wind_plume")
+    mission = load_mission("wind_plume", {"episode.peer_arrival_fraction": 0.9})
     arrival = arrival_level(mission)
     cfg = perception_config(mission, arrival, live_detection_level(mission, arrival))
     search = LiveSearch(cfg, two, lambda wall: time.monotonic() - wall, 10.0)
