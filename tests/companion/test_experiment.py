@@ -25,6 +25,14 @@ TINY = [
     "learning.actor_hidden=[32]",
     "--set",
     "learning.critic_hidden=[32]",
+    # The wind plume's recipe: 2 infotaxis demonstrations, not 120, no validations, and
+    # quick's 40 steps an episode, not 120.
+    "--set",
+    "learning.warm_start_episodes=2",
+    "--set",
+    "learning.validation_maps=0",
+    "--set",
+    "episode.max_steps=40",
 ]
 
 
