@@ -106,6 +106,35 @@ def fly_one(
     return done, json.loads(summary_path.read_text())
 
 
+def fly_pair(
+    ports: PortPlan,
+    swarm_base: int,
+    checkpoint: Path,
+    extra: list[str],
+    time_limit: int,
+    tmp_path: Path,
+) -> list[dict[str, Any]]:
+    """Two `companion fly` on vehicles 1 and 2 of ``MISSION``, peers over their swarm link,
+    holding at the end; their summaries, once both exited cleanly."""
+    procs = []
+    for i in range(2):
+        cmd = [
+            sys.executable, "-m", "companion.cli", "fly",
+            "--connect", f"udpin:127.0.0.1:{ports.udp_client(i)}",
+            "--mission", MISSION, "--model", str(checkpoint), "--end", "hold", *extra,
+            "--time-limit", str(time_limit), "--summary", str(tmp_path / f"summary{i}.json"),
+            "--log", str(tmp_path / f"flight{i}.jsonl"),
+            "--swarm-listen", f"udpin:127.0.0.1:{swarm_base + i}",
+            "--swarm-peer", f"udpout:127.0.0.1:{swarm_base + 1 - i}",
+        ]  # fmt: skip
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+    deadline = time.monotonic() + time_limit + 30
+    outputs = [p.communicate(timeout=max(1.0, deadline - time.monotonic()))[0] for p in procs]
+    for proc, out in zip(procs, outputs, strict=True):
+        assert proc.returncode == 0, out.decode(errors="replace")[-2000:]
+    return [json.loads((tmp_path / f"summary{i}.json").read_text()) for i in range(2)]
+
+
 @pytest.fixture
 def server() -> Iterator[tuple[Any, PortPlan, int]]:
     with running_sim(MISSION, 2, seed=1) as (sim, ports, swarm_base):
@@ -118,29 +147,11 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
     server: Any, tmp_path: Path
 ) -> None:
     sim, ports, swarm_base = server
-    procs = []
-    for i in range(2):
-        cmd = [
-            sys.executable, "-m", "companion.cli", "fly",
-            "--connect", f"udpin:127.0.0.1:{ports.udp_client(i)}",
-            "--mission", MISSION, "--model", str(CHECKPOINT), "--end", "hold",
-            "--set", "episode.peer_arrival_fraction=0.9",  # the checkpoint's; now off
-            "--time-limit", "120", "--summary", str(tmp_path / f"summary{i}.json"),
-            "--log", str(tmp_path / f"flight{i}.jsonl"),
-            "--swarm-listen", f"udpin:127.0.0.1:{swarm_base + i}",
-            "--swarm-peer", f"udpout:127.0.0.1:{swarm_base + 1 - i}",
-        ]  # fmt: skip
-        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
-    deadline = time.monotonic() + 120
-    outputs = []
-    for proc in procs:
-        out, _ = proc.communicate(timeout=max(1.0, deadline - time.monotonic()))
-        outputs.append(out.decode(errors="replace"))
+    # The checkpoint's swarm test (wind_plume has it off now).
+    extra = ["--set", "episode.peer_arrival_fraction=0.9"]
+    summaries = fly_pair(ports, swarm_base, CHECKPOINT, extra, 120, tmp_path)
     source = np.asarray(sim.world.swarm.map.sources[0])
-    summaries = [json.loads((tmp_path / f"summary{i}.json").read_text()) for i in range(2)]
 
-    for proc, out in zip(procs, outputs, strict=True):
-        assert proc.returncode == 0, out[-2000:]
     wind = np.asarray(load_mission(MISSION).world.plume.wind)
     threshold = load_mission(MISSION).episode.success_threshold
     for i, s in enumerate(summaries):
@@ -173,24 +184,9 @@ def test_two_companions_fly_the_wind_plumes_default_recipe_to_the_source(
     # downwind UAV starts in the plume, the upwind one where there is no gas: its copy of
     # the belief is made of the other's readings (GAS_READ), its wind is the autopilot's.
     sim, ports, swarm_base = server
-    procs = []
-    for i in range(2):
-        cmd = [
-            sys.executable, "-m", "companion.cli", "fly",
-            "--connect", f"udpin:127.0.0.1:{ports.udp_client(i)}",
-            "--mission", MISSION, "--model", str(WIND_GUIDED_CHECKPOINT), "--end", "hold",
-            "--time-limit", "90", "--summary", str(tmp_path / f"summary{i}.json"),
-            "--log", str(tmp_path / f"flight{i}.jsonl"),
-            "--swarm-listen", f"udpin:127.0.0.1:{swarm_base + i}",
-            "--swarm-peer", f"udpout:127.0.0.1:{swarm_base + 1 - i}",
-        ]  # fmt: skip
-        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
-    outputs = [p.communicate(timeout=150)[0].decode(errors="replace") for p in procs]
-    for proc, out in zip(procs, outputs, strict=True):
-        assert proc.returncode == 0, out[-2000:]
+    summaries = fly_pair(ports, swarm_base, WIND_GUIDED_CHECKPOINT, [], 90, tmp_path)
     source = np.asarray(sim.world.swarm.map.sources[0])
     threshold = load_mission(MISSION).episode.success_threshold
-    summaries = [json.loads((tmp_path / f"summary{i}.json").read_text()) for i in range(2)]
     for i, s in enumerate(summaries):
         assert s["search"]["wind_enu"] is not None, s
         assert closest_approach(tmp_path / f"flight{i}.jsonl", source) <= threshold, s
