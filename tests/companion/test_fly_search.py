@@ -1,12 +1,15 @@
-"""The search state flown live: wind from the autopilot, detections shared between companions.
+"""The search states flown live: wind from the autopilot, readings shared between companions.
 
 Two `companion fly` processes, each on its own PX4-flavoured vehicle of one sim_vehicle
-server in a wind plume, fly a checkpoint trained with ``learning.state: search``
+server in a wind plume, fly a trained checkpoint. The default run flies wind_plume's default
+recipe (tests/data/wind_guided.safetensors: `companion train --mission wind_plume --seed 0`,
+the guided state on the swarm's shared belief); the slow ones fly the search state
 (tests/data/wind_search.safetensors: `companion train --mission wind_plume --state search
---set learning.reward=progress --set learning.train_arrival=onboard --episodes 1000`). The
-wind reaches each companion as WIND_COV, the detections travel between them as GAS_HIT over
-their swarm link on loopback. Vehicle 1 starts in the plume downwind of the leak; vehicle 2
-starts upwind of it and off to the side, where there is no gas to follow.
+--set learning.reward=progress --set learning.train_arrival=onboard --episodes 1000`), the
+belief states on the intermittent plume and the baselines. The wind reaches each companion
+as WIND_COV, the readings travel between them as GAS_HIT and GAS_READ over their swarm link
+on loopback. Vehicle 1 starts in the plume downwind of the leak; vehicle 2 starts upwind of
+it and off to the side, where there is no gas to follow.
 """
 
 from __future__ import annotations
@@ -143,6 +146,7 @@ def server() -> Iterator[tuple[Any, PortPlan, int]]:
         yield sim, ports, swarm_base
 
 
+@pytest.mark.slow  # 11-14 s; the default run flies wind_plume's default recipe live
 def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_detection(
     server: Any, tmp_path: Path
 ) -> None:
@@ -176,7 +180,6 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
         assert upwind["first_peer_detection_s"] <= upwind["first_detection_s"]
 
 
-@pytest.mark.slow  # 11-14 s; the default run flies the search state live with its peers
 def test_two_companions_fly_the_wind_plumes_default_recipe_to_the_source(
     server: Any, tmp_path: Path
 ) -> None:
@@ -186,9 +189,12 @@ def test_two_companions_fly_the_wind_plumes_default_recipe_to_the_source(
     sim, ports, swarm_base = server
     summaries = fly_pair(ports, swarm_base, WIND_GUIDED_CHECKPOINT, [], 90, tmp_path)
     source = np.asarray(sim.world.swarm.map.sources[0])
-    threshold = load_mission(MISSION).episode.success_threshold
+    mission = load_mission(MISSION)
+    wind, threshold = np.asarray(mission.world.plume.wind), mission.episode.success_threshold
     for i, s in enumerate(summaries):
+        # The wind read over MAVLink (WIND_COV) is the world's, within the estimate noise.
         assert s["search"]["wind_enu"] is not None, s
+        assert np.linalg.norm(np.asarray(s["search"]["wind_enu"][:2]) - wind) < 1.5, s
         assert closest_approach(tmp_path / f"flight{i}.jsonl", source) <= threshold, s
         if s["reached_source"]:
             assert np.linalg.norm(np.asarray(s["arrived_position_enu"]) - source) <= threshold
@@ -197,7 +203,7 @@ def test_two_companions_fly_the_wind_plumes_default_recipe_to_the_source(
     assert upwind["belief"]["entropy"] < 0.6, upwind
 
 
-@pytest.mark.slow  # 6.5 s; the default run flies the learned search and belief states live
+@pytest.mark.slow  # 6.5 s; the default run flies the guided state live in wind
 def test_cast_and_surge_flies_live_from_the_autopilots_wind(server: Any, tmp_path: Path) -> None:
     sim, ports, _ = server
     _, summary = fly_one(ports, MISSION, ["--policy", "cast-surge"], 90, tmp_path)
@@ -217,7 +223,7 @@ def intermittent_server() -> Iterator[tuple[Any, PortPlan, int]]:
         yield sim, ports, swarm_base
 
 
-@pytest.mark.slow  # 12-15 s each; the default run flies the search state live with its peers
+@pytest.mark.slow  # 12-15 s each; the default run flies the guided state live in wind
 @pytest.mark.parametrize("state", ["belief", "guided"])
 def test_the_belief_states_fly_live_and_the_belief_closes_in_on_the_leak(
     state: str, intermittent_server: Any, tmp_path: Path
@@ -251,7 +257,7 @@ def test_the_belief_states_fly_live_and_the_belief_closes_in_on_the_leak(
         assert np.linalg.norm(np.asarray(summary["arrived_position_enu"]) - source) <= threshold
 
 
-@pytest.mark.slow  # 20 s; the default run flies the search state live with its peers
+@pytest.mark.slow  # 20 s; the default run flies the guided state live in wind
 def test_two_companions_keep_copies_of_one_shared_belief_from_each_others_readings(
     tmp_path: Path,
 ) -> None:
