@@ -367,11 +367,15 @@ def test_the_compact_wire_format_goes_both_ways(serve: ServerFactory) -> None:
     assert client.bytes_sent == len(encode_wire(local, "f16z"))
 
 
-def test_starting_a_server_leaves_no_folder_behind(serve: ServerFactory) -> None:
+def test_starting_a_server_leaves_no_folder_behind(
+    serve: ServerFactory, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Every start made a temporary folder for the ready file and left it (846 piled up in
-    # /tmp over a few sessions of tests).
-    before = set(Path(tempfile.gettempdir()).glob("fedserver-ready-*"))
+    # /tmp over a few sessions of tests). A temporary folder of this test's own, so that
+    # the servers other tests start meanwhile (on the other worker) are not counted.
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     server = serve()
     assert server.url.startswith("http://127.0.0.1:")
+    assert list(tmp_path.glob("fedserver-ready-*")) == [], "the ready folder outlived the start"
     server.stop()
-    assert set(Path(tempfile.gettempdir()).glob("fedserver-ready-*")) <= before
+    assert list(tmp_path.glob("fedserver-ready-*")) == []
