@@ -59,7 +59,8 @@ def body_spread(
     """Max - min of the true readings of a body ``distance`` metres from ``source`` (3,).
 
     The body is at the source's height, displaced horizontally: downwind for a Gaussian
-    plume, east otherwise (the isotropic field looks the same in every direction).
+    plume and for an intermittent one in wind, east otherwise (the isotropic field looks
+    the same in every direction).
     """
     centre = frozen_array(source, (3,), "source")
     offs = points_array(offsets, 3, "offsets")

@@ -9,7 +9,7 @@ the chance of finding the source at the next position (the infotaxis criterion):
 
 That criterion alone (``criterion="entropy"``) stalls once the belief is sharp but far:
 every move then gains about nothing, and in the isotropic field, where every reading is a
-detection, the UAV circles the source at a constant reading (0 % success measured on
+detection, the UAV circles the source at a constant reading (1 % success measured on
 paper_gas_search, docs/baselines.md). The default (``"space-aware"``) takes instead the
 move of least expected search time left after the reading, the belief's mean distance to
 the source plus half its effective number of cells, D + 2^(S_bits - 1) - 1/2: a heuristic

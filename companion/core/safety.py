@@ -1,11 +1,12 @@
 """Safety rules between the policy and the autopilot that the offline trainer also applies.
 
-Both are mission settings, off by default (the paper has neither):
+Both are mission settings, on by default (the paper has neither; ``NO_SAFETY`` turns both
+off):
 
-- the separation rule (``safety.separation_rule``): a move that would bring a UAV within
-  ``min_separation`` of another UAV's predicted position is replaced. It matters most for
-  UAVs that converge on the source, where the ones that arrived first hold.
-- the obstacle rule (``safety.obstacle_rule``): a move whose end point would come within
+- the separation rule (``safety.separation_rule``): a move whose path over one decision
+  would bring a UAV within ``min_separation`` of another UAV's path is replaced. It matters
+  most for UAVs that converge on the source, where the ones that arrived first hold.
+- the obstacle rule (``safety.obstacle_rule``): a move whose predicted path would come within
   ``uav_radius + obstacle_margin`` (horizontally) of the nearest ranged object's surface
   point is replaced.
 
