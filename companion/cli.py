@@ -740,6 +740,13 @@ def _add_experiment(sub: _Commands) -> None:
         help="fly the unseen-map evaluation (baselines) of complete runs again from their "
         "saved models, without retraining",
     )
+    x.add_argument(
+        "--settings",
+        default="",
+        metavar="LABEL[,LABEL...]",
+        help="only these settings of the experiments (e.g. search's wind,intermittent); "
+        "default: every one",
+    )
     _add_set(x)
     x.add_argument("--no-progress", action="store_true")
     x.set_defaults(func=_cmd_experiment)
@@ -762,6 +769,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         threshold=args.threshold,
         progress=not args.no_progress,
         reevaluate=args.reevaluate,
+        only=tuple(label.strip() for label in args.settings.split(",") if label.strip()),
     )
     result = run_experiments(args.names, opts)
     return 1 if result.failed else 0

@@ -122,11 +122,19 @@ def run_experiments(
         for n in EXPERIMENTS if name == "all" else (name,):
             if n not in chosen:
                 chosen.append(n)
+    labels = {s.label for n in chosen for s in settings(n)}
+    unknown = [label for label in opts.only if label not in labels]
+    if unknown:
+        raise ValueError(
+            f"--settings: no setting {unknown[0]!r} in {', '.join(chosen)} "
+            f"(its settings: {', '.join(sorted(labels))})"
+        )
     if opts.backend == "ray":
         import_ray()  # fail before any work when the extra is missing
         if not opts.address:
             raise ValueError("--backend ray needs --address (a running Ray cluster, or 'auto')")
     specs = {name: plan(name, opts) for name in chosen}
+    chosen = [name for name in chosen if specs[name]]  # --settings may leave one none
     all_specs = [s for name in chosen for s in specs[name]]
     n_new = len({s.key for s in all_specs if not is_complete(s)})
     log(

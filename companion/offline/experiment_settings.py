@@ -250,6 +250,8 @@ class SweepOptions:
     reevaluate: bool = False
     """Fly the unseen-map evaluation of complete runs again with their saved models (after
     a change to the evaluation or the safety rules), without retraining."""
+    only: tuple[str, ...] = ()
+    """Only the settings of these labels (``--settings``); empty: every setting."""
 
 
 def plan(name: str, opts: SweepOptions) -> list[RunSpec]:
@@ -259,6 +261,8 @@ def plan(name: str, opts: SweepOptions) -> list[RunSpec]:
     base = {**({} if opts.safety else NO_SAFETY), **opts.overrides}
     runs: list[RunSpec] = []
     for setting in settings(name):
+        if opts.only and setting.label not in opts.only:
+            continue
         overrides = {**base, **dict(setting.overrides)}
         mission_name = setting.mission or opts.mission
         mission = load_mission(mission_name, overrides)

@@ -131,6 +131,7 @@ def test_a_changed_budget_redoes_the_run(tmp_path, capsys):
         (["fig5", "--episodes", "0"], "--episodes must be at least 1"),
         (["fig5", "--workers", "0"], "--workers must be at least 1"),
         (["fig5", "--set", "sensors.noise_variance=-1"], "sensors.noise_variance"),
+        (["search", "--settings", "wind,nope"], "--settings: no setting 'nope' in search"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
@@ -250,7 +251,7 @@ def test_byzantine_runs_end_to_end(tmp_path):
         assert (folder / f"byzantine-{strategy}.png").stat().st_size > 1000
 
 
-def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path):
+def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path, capsys):
     from companion.offline.experiment import SEARCH_POLICIES
 
     args = ["experiment", "search", "--out", str(tmp_path), "--workers", "1", *TINY]
@@ -291,6 +292,13 @@ def test_the_search_experiment_flies_every_baseline_on_every_plume(tmp_path):
     assert main([*args, *sets]) == 0
     assert rows(tmp_path / "search" / "evaluation.csv") == evaluation
 
+    # --settings wind: its finished run is reused, and the outputs hold the wind plume only.
+    capsys.readouterr()
+    assert main([*args, *sets, "--settings", "wind"]) == 0
+    assert "1 runs, at most 0 to train" in capsys.readouterr().out
+    wind = [r for r in evaluation if r["plume"] == "wind"]
+    assert rows(tmp_path / "search" / "evaluation.csv") == wind
+
 
 def test_the_search_experiment_trains_each_plume_for_its_missions_episodes(tmp_path):
     from companion.offline.experiment import SweepOptions, plan
@@ -302,6 +310,18 @@ def test_the_search_experiment_trains_each_plume_for_its_missions_episodes(tmp_p
     assert by_plume["isotropic"] == by_plume["isotropic-search"] == 1000
     asked = plan("search", SweepOptions(out=tmp_path, episodes=7))
     assert {s.episodes for s in asked} == {7}
+
+
+def test_settings_picks_runs_that_are_the_full_experiments_own(tmp_path):
+    from companion.offline.experiment import SweepOptions, plan
+
+    full = plan("search", SweepOptions(out=tmp_path))
+    some = plan("search", SweepOptions(out=tmp_path, only=("wind", "intermittent")))
+    assert {s.setting.label for s in some} == {"wind", "intermittent"}
+    assert len(some) == 6  # 3 seeds each
+    # The same keys and folders: runs finished by either are the other's.
+    picked = {(s.key, s.folder) for s in full if s.setting.label in ("wind", "intermittent")}
+    assert {(s.key, s.folder) for s in some} == picked
 
 
 def test_the_search_experiment_starts_its_longest_run_first(tmp_path):
