@@ -372,7 +372,7 @@ def test_starting_a_server_leaves_no_folder_behind(
 ) -> None:
     # Every start made a temporary folder for the ready file and left it (846 piled up in
     # /tmp over a few sessions of tests). A temporary folder of this test's own, so that
-    # the servers other tests start meanwhile (on the other worker) are not counted.
+    # servers that other processes start meanwhile in /tmp are not counted.
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     server = serve()
     assert server.url.startswith("http://127.0.0.1:")
