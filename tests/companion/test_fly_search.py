@@ -156,8 +156,8 @@ def test_a_companion_with_no_gas_to_follow_is_pulled_to_the_source_by_its_peers_
     summaries = fly_pair(ports, swarm_base, CHECKPOINT, extra, 120, tmp_path)
     source = np.asarray(sim.world.swarm.map.sources[0])
 
-    wind = np.asarray(load_mission(MISSION).world.plume.wind)
-    threshold = load_mission(MISSION).episode.success_threshold
+    mission = load_mission(MISSION)
+    wind, threshold = np.asarray(mission.world.plume.wind), mission.episode.success_threshold
     for i, s in enumerate(summaries):
         search = s["search"]
         # The wind read over MAVLink (WIND_COV) is the world's, within the estimate noise.
