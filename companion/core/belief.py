@@ -78,13 +78,18 @@ class BeliefSettings:
     """Factor on the cells within the arrival radius of a UAV that was not stopped there."""
 
 
+PRUNE = 1e-15
+"""Infotaxis's expectations (:meth:`SourceBelief.move_values`) skip the cells whose
+probability is below this share of the most probable cell's."""
+
+
 def poisson_below(edges: np.ndarray, expected: np.ndarray) -> np.ndarray:
     """(N, E) P(X < edge) for X Poisson with (N,) means ``expected``, at (E,) whole-number
     ``edges`` >= 1: scipy's ``pdtr(edges - 1, expected)``, summed from the probability mass
     function's recurrence (under half of pdtr's cost on the edges a belief uses)."""
     edges = np.asarray(edges)
     whole = np.rint(edges).astype(np.int64)
-    if edges.size == 0 or whole.min() < 1 or not np.allclose(edges, whole):
+    if edges.size == 0 or whole.min() < 1 or not (edges == whole).all():
         result: np.ndarray = pdtr(edges[None, :] - 1.0, expected[:, None])
         return result
     mu = np.asarray(expected, dtype=np.float64)
@@ -233,8 +238,13 @@ class SourceBelief:
         inside = np.all((ahead >= arena.lower) & (ahead <= arena.upper), axis=1)
         inside |= moves == 0  # staying is always possible
         belief = self.probability[row]
-        offsets = ahead[:, None, :] - self.cells[None, :, :]  # (M, G, 2)
-        distance = np.hypot(offsets[..., 0], offsets[..., 1])  # (M, G)
+        # Cells below PRUNE of the most probable one change no value by more than about
+        # 1e-12 of itself (far below the 1e-9 tie-break of Infotaxis._choose), so the
+        # expectations run over the others only: a sharp belief costs a few of its cells.
+        kept = belief > PRUNE * belief.max()
+        cells, belief = self.cells[kept], belief[kept]
+        offsets = ahead[:, None, :] - cells[None, :, :]  # (M, G', 2)
+        distance = np.hypot(offsets[..., 0], offsets[..., 1])  # (M, G')
         found = distance <= self.found_radius
         p_found = (found * belief[None, :]).sum(axis=1)  # (M,)
         rest = np.where(found, 0.0, belief[None, :])

@@ -34,6 +34,7 @@ the level, did no better (48% at 0.7) at six times the cost.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -86,6 +87,8 @@ class LikelihoodArrival:
         self.grid = np.stack(grid, axis=-1).reshape(-1, 3)
         radius = ARRIVAL_RADIUS_FRACTION * mission.episode.success_threshold
         self.near = np.linalg.norm(self.grid, axis=1) <= radius
+        self._grid_squared = (self.grid**2).sum(axis=1)
+        self._grid_minus_twice = -2.0 * self.grid
         self.wind = WindTracker(np.asarray(plume.wind, dtype=np.float64), WIND_TAU_S)
         self.reset(0)
 
@@ -135,15 +138,29 @@ class LikelihoodArrival:
         """The posterior probability that the source lies within 0.9 th_succ of ``here``,
         from UAV ``row``'s kept readings."""
         taken, hits = self._kept(row)
-        sources = here[None, :] + self.grid
-        rel = taken[:, None, :] - sources[None, :, :]  # (readings, cells, 3)
-        distance = np.maximum(np.linalg.norm(rel, axis=2), _MIN_DISTANCE)
+        # Reading r's offset from candidate c is a_r - g_c (a: from the UAV, g: the grid's
+        # offsets): the squared distance |a|^2 - 2 a.g + |g|^2 (off by under 1e-11 m^2, the
+        # least distance being 0.1 m) and the downwind part from (R,) and (C,) terms.
+        a = taken - here[None, :]
+        squared = a @ self._grid_minus_twice.T
+        squared += (a * a).sum(axis=1)[:, None]
+        squared += self._grid_squared[None, :]
+        distance = np.sqrt(np.maximum(squared, _MIN_DISTANCE**2, out=squared), out=squared)
         d, speed = self.diffusivity, float(np.hypot(*wind))
         decay = np.sqrt(d * self.lifetime / (1.0 + speed * speed * self.lifetime / (4.0 * d)))
-        exponent = rel[..., :2] @ wind / (2.0 * d) - distance / decay
-        rate = np.exp(exponent) / (4.0 * np.pi * d * distance) * self.per_hit * sensors
-        rate = np.maximum(rate, 1e-12)
-        log_like = (hits[:, None] * np.log(rate) - rate).sum(axis=0)
+        # exp(drift / (2 D) - distance / decay) / distance * per_hit * sensors / (4 pi D),
+        # the constant and the readings' downwind part folded in before broadcasting.
+        scale = math.log(self.per_hit * sensors / (4.0 * math.pi * d))
+        reading_part = a[:, :2] @ wind / (2.0 * d) + scale
+        grid_part = self.grid[:, :2] @ wind / (2.0 * d)
+        exponent = reading_part[:, None] - grid_part[None, :]
+        exponent -= distance * (1.0 / decay)
+        rate = np.exp(exponent, out=exponent)
+        rate /= distance
+        np.maximum(rate, 1e-12, out=rate)
+        # Most readings count no hit: the log of the rate only where one did.
+        counted = hits > 0
+        log_like = hits[counted] @ np.log(rate[counted]) - rate.sum(axis=0)
         posterior = log_like - logsumexp(log_like)
         return float(np.exp(logsumexp(posterior[self.near])))
 

@@ -267,6 +267,34 @@ def test_poisson_below_is_scipys_poisson_cdf() -> None:
     )
 
 
+def test_infotaxis_move_values_on_a_sharp_belief_skip_only_cells_that_change_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """After hits the belief is sharp: most cells fall below PRUNE of the most probable one
+    and the move values skip them, yet agree with the values over every cell to 1e-9."""
+    from companion.core import belief as belief_module
+
+    mission = quiet("intermittent_plume")
+    flight = placed_flight(mission, [[6.0, 1.0, 0.0], [9.0, -2.0, 0.0]], seed=2)
+    for _ in range(25):  # both hover downwind of the leak, in its hits
+        flight.step(np.zeros(2, dtype=np.int64))
+    guided = flight.belief
+    assert isinstance(guided, GuidedBelief)
+    grid = guided.grid
+    probability = grid.probability[0]
+    assert (probability <= belief_module.PRUNE * probability.max()).mean() > 0.5
+    moves = np.flatnonzero(DIRECTIONS[:, 2] == 0.0)
+    plume = grid.plume.with_wind(np.array([2.0, 0.3]))
+    for here in ([-4.0, 3.0], [10.0, -8.0], [30.0, 30.0]):
+        here_en = flight.swarm.map.sources[0][:2] + np.array(here)
+        for criterion in ("space-aware", "entropy"):
+            skipped = grid.move_values(0, plume, here_en, moves, criterion)
+            monkeypatch.setattr(belief_module, "PRUNE", 0.0)
+            every = grid.move_values(0, plume, here_en, moves, criterion)
+            monkeypatch.undo()
+            np.testing.assert_allclose(skipped, every, rtol=1e-9, atol=1e-12)
+
+
 # -- the likelihood arrival test (episode.arrival_likelihood) ------------------------------
 
 
@@ -490,3 +518,33 @@ def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_do
     assert verdicts[-1] == (True, True)
     assert all(a == b for a, b in verdicts)
     assert agent.arrived_by == "likelihood"
+
+
+def test_the_likelihood_tests_mass_is_the_posterior_under_the_plumes_own_mean() -> None:
+    """The test's posterior over its local grid, worked out again candidate by candidate
+    with the plume model itself (a unit source at each candidate, the UAV's wind): the
+    rate of hits per reading is the model's mean times sensors, hits per unit and second."""
+    mission = quiet("intermittent_plume", arrival_likelihood_readings="own")
+    test = LikelihoodArrival(mission, 1.0)
+    test.reset(1)
+    rng = np.random.default_rng(7)
+    here, wind, sensors = np.array([1.5, -0.5, 0.5]), np.array([1.7, 0.6]), 4
+    plume_cfg = mission.world.plume
+    per_hit = plume_cfg.hit_rate * plume_cfg.sample_time_s
+    # Readings around the UAV, their hits drawn from a source 2 m from it.
+    taken = here + rng.uniform([-3.0, -4.0, -2.0], [8.0, 4.0, 2.0], (30, 3))
+    source = here + np.array([-1.0, 1.7, 0.0])
+    truth = make_plume(plume_cfg, source[None, :], np.ones(1)).with_wind(wind)
+    hits = rng.poisson(truth.concentration(taken) * per_hit * sensors).astype(np.float64)
+    test._positions[0], test._hits[0] = taken, hits
+    log_like = np.empty(test.grid.shape[0])
+    for c, offset in enumerate(test.grid):
+        plume = make_plume(plume_cfg, (here + offset)[None, :], np.ones(1)).with_wind(wind)
+        rate = np.maximum(plume.concentration(taken) * per_hit * sensors, 1e-12)
+        log_like[c] = (hits * np.log(rate) - rate).sum()
+    posterior = np.exp(log_like - log_like.max())
+    posterior /= posterior.sum()
+    expected = posterior[test.near].sum()
+
+    assert 0.01 < expected < 0.99  # a mass that tells the grid's cells apart
+    np.testing.assert_allclose(test.mass_near(0, here, wind, sensors), expected, rtol=1e-9)
