@@ -126,6 +126,31 @@ def colliding(
     return tower_hit, uav_hit
 
 
+def out_of_reach(
+    positions: FloatArray, active: BoolArray, uav_radius: float, towers: Towers, reach: float
+) -> bool:
+    """True when no ``active`` UAV can touch a tower or another active UAV (the test of
+    :func:`colliding`) while each moves at most ``reach`` metres from (n, 3) ``positions``.
+
+    Only horizontal distances: flight within a decision period moves a UAV at most its
+    greatest speed times the period horizontally (the walls only cut a move short), but
+    the terrain can lift it without bound. A pair needs to close 2 ``reach``; 1 mm of margin
+    covers the rounding of the distances."""
+    margin = 1e-3
+    idx = np.flatnonzero(active)
+    en = positions[idx, :2]
+    if towers.count and idx.size:
+        dist2 = cdist(en, towers.centres, "sqeuclidean")
+        if dist2.min() <= (towers.radius + uav_radius + reach + margin) ** 2:
+            return False
+    if idx.size > 1:
+        dist2 = cdist(en, en, "sqeuclidean")
+        np.fill_diagonal(dist2, np.inf)
+        if dist2.min() <= (2.0 * uav_radius + 2.0 * reach + margin) ** 2:
+            return False
+    return True
+
+
 class Swarm:
     """n point-mass UAVs with gas sensors in a world whose map changes now and then."""
 
@@ -242,6 +267,12 @@ class Swarm:
         visible = self._active.copy()
         active = self._active.copy()
         collided = np.zeros(self.n_agents, dtype=bool)
+        # Each sub-step moves the velocity along the segment towards the setpoint (or cuts
+        # it), so no speed in this period exceeds the faster of now's and the setpoint's.
+        speed = max(float(row_norms(state.velocities).max()), float(row_norms(setpoints).max()))
+        reach = min(speed, safety.max_speed) * self.mission.episode.decision_period
+        check = not out_of_reach(state.positions, active, self.mission.swarm.uav_radius,
+                                 self._map.towers, reach)  # fmt: skip
         for _ in range(self._substeps):
             moved = dynamics.step(state, setpoints, self._dt, safety.max_accel, safety.max_speed)
             moved = self._constrain(moved)
@@ -251,6 +282,8 @@ class Swarm:
                     np.where(active[:, None], moved.velocities, 0.0),
                 )
             state = moved
+            if not check:
+                continue
             hit = self._colliding(state.positions, active)
             if hit.any():
                 collided |= hit

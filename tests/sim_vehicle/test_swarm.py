@@ -257,3 +257,53 @@ def test_step_checks_its_input_and_needs_a_reset() -> None:
         swarm.step(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="vel_setpoints"):
         swarm.step(np.full((3, 3), np.nan))
+
+
+@pytest.mark.parametrize("end_on_collision", [True, False])
+def test_steps_out_of_reach_of_any_collision_skip_the_checks_and_fly_the_same(
+    monkeypatch: pytest.MonkeyPatch, end_on_collision: bool
+) -> None:
+    """A decision step in which no UAV can reach a tower or another UAV skips the
+    sub-steps' collision checks; on hilly ground among many towers, six UAVs flying random
+    setpoints at changing speeds read exactly what they read with every check made."""
+    from sim_vehicle import swarm as swarm_module
+
+    crowded = mission(
+        swarm__n_uavs=6,
+        world__obstacles__count=12,
+        episode__end_on_collision=end_on_collision,
+    )
+    speed = crowded.safety.max_speed
+    skipped: list[bool] = []
+    real = swarm_module.out_of_reach
+
+    def counted(*args: Any) -> bool:
+        skipped.append(real(*args))
+        return skipped[-1]
+
+    def flights(skip: bool) -> list[Any]:
+        monkeypatch.setattr(swarm_module, "out_of_reach", counted if skip else lambda *a: False)
+        swarm = Swarm(crowded, np.random.default_rng(4))
+        rng = np.random.default_rng(5)
+        out = []
+        for episode in range(6):
+            out.append(swarm.reset())
+            for _ in range(40):
+                heading = rng.normal(size=(6, 3)) * [1.0, 1.0, 0.3]
+                if episode % 2:  # towards the swarm's centre: into each other
+                    positions = out[-1].positions
+                    heading += (positions.mean(axis=0) - positions) * [0.3, 0.3, 0.0]
+                # At speeds that change from step to step, up to the top speed.
+                heading *= rng.uniform(0.2, 1.0) * speed / np.linalg.norm(heading, axis=1)[:, None]
+                out.append(swarm.step(heading))
+        return out
+
+    checked, fast = flights(skip=False), flights(skip=True)
+
+    for every, some in zip(checked, fast, strict=True):
+        for field in dataclasses.fields(every):
+            np.testing.assert_array_equal(getattr(some, field.name), getattr(every, field.name))
+    # The checks that ran caught UAVs hitting towers and each other.
+    assert any((r.collided & ~r.nearest_is_uav).any() for r in checked)
+    assert any((r.collided & r.nearest_is_uav).any() for r in checked)
+    assert 0.1 < np.mean(skipped) < 0.95  # and the skip was taken, but not always
