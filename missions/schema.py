@@ -411,6 +411,9 @@ class Learning(_Section):
     from their own seed stream, disjoint from training's and evaluation's."""
     validation_period: Annotated[int, Field(ge=1)] = 50
     """Training episodes between two validations (``validation_maps``)."""
+    validation_background: bool = True
+    """Fly the validations in a worker process while training goes on (the same scores;
+    training waits only for the last); false: in line."""
     torch_threads: Annotated[int, Field(ge=1)] = 1
     """torch intra-op threads; 1 by default (two collapse when the other core is busy)."""
 

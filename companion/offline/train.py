@@ -113,18 +113,21 @@ def train(
     run = _Training(mission, mode, n_agents, seed, out_dir, federation)
     if run.warm_report is not None:
         (out_dir / "warm_start.json").write_text(json.dumps(run.warm_report, indent=1) + "\n")
-    validation = (
-        Validation(mission, run.obs_dim, seed, out_dir)
-        if mission.learning.validation_maps
-        else None
-    )
-    if validation is not None:
-        validation.score(0, run.deployed())
     n = run.n
     recent: deque[float] = deque(maxlen=100)
     csv_path = out_dir / "episodes.csv"
     bar = tqdm(range(episodes), desc=f"train {mode} x{n}", disable=not progress, unit="ep")
     with contextlib.ExitStack() as stack, csv_path.open("w", newline="") as fh:
+        validation = None
+        if mission.learning.validation_maps:
+            validation = stack.enter_context(Validation(mission, run.obs_dim, seed, out_dir))
+            validation.submit(0, run.deployed())
+
+        def validated(wait: bool = False) -> None:
+            if validation is not None:
+                for row in validation.collect(wait):
+                    bar.write(f"validation after {row['episodes_trained']} episodes: {row}")
+
         if isinstance(run.channel, HttpFederation):
             stack.enter_context(run.channel)
         writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
@@ -150,15 +153,17 @@ def train(
                 env_steps=run.env_steps,
             )
             if validation is not None and validation.due(episode + 1):
-                row = validation.score(episode + 1, run.deployed())
-                bar.write(f"validation after {episode + 1} episodes: {row}")
+                validation.submit(episode + 1, run.deployed())
+            validated()
             bar.set_postfix(score=f"{np.mean(recent):.2f}")
-    run.global_weights = run.deployed()
+        run.global_weights = run.deployed()
+        if validation is not None:
+            # The last model too, for comparison; the best validated is the one deployed.
+            if validation.scored_at != episodes:
+                validation.submit(episodes, run.global_weights)
+            validated(wait=True)
     model_path = out_dir / "model.safetensors"
     if validation is not None:
-        # The last model too, for comparison; the best validated is the one deployed.
-        if validation.scored_at != episodes:
-            validation.score(episodes, run.global_weights)
         save_checkpoint(
             out_dir / "model_last.safetensors", run.global_weights, mission, run.obs_dim
         )

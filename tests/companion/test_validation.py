@@ -82,3 +82,27 @@ def test_the_best_validated_model_is_saved_and_training_is_unchanged(tmp_path: P
     training.reset()
     sources.append(np.asarray(training.map.sources[0]))
     assert len({tuple(np.round(s, 6)) for s in sources}) == 3, sources
+
+
+def test_validation_in_a_worker_process_scores_and_chooses_as_in_line(tmp_path: Path) -> None:
+    """``validation_background`` (the default) flies the scores in a process of its own
+    while training goes on: the same scores, in the same order, the same model chosen."""
+    runs = {}
+    for name, background in (("worker", True), ("in_line", False)):
+        mission = small(validation_maps=3, validation_period=1, validation_background=background)
+        train(mission, episodes=4, seed=5, out_dir=tmp_path / name, progress=False)
+        runs[name] = (
+            (tmp_path / name / "validation.csv").read_text(),
+            json.loads((tmp_path / name / "validation.json").read_text()),
+            load_checkpoint(tmp_path / name / "model.safetensors")[0],
+        )
+
+    (csv_worker, report_worker, chosen_worker), (csv_line, report_line, chosen_line) = (
+        runs["worker"],
+        runs["in_line"],
+    )
+    assert csv_worker == csv_line
+    assert [int(line.split(",")[0]) for line in csv_line.splitlines()[1:]] == [0, 1, 2, 3, 4]
+    assert report_worker == report_line
+    for name, value in chosen_line.items():
+        np.testing.assert_array_equal(chosen_worker[name], value)
