@@ -23,6 +23,7 @@ resets). Every public name this module defined before the split is still importa
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -247,14 +248,15 @@ class Autopilot(Commands, Setpoints, ParameterProtocol, Failsafes, Guidance):
         pos_enu: FloatArray,
         vel_enu: FloatArray,
         ground_up: float,
-        lla: tuple[float, float, float] | None = None,
+        lla: tuple[float, float, float] | Callable[[], tuple[float, float, float]] | None = None,
         wind_enu: FloatArray | None = None,
     ) -> None:
         """Take the vehicle's true state after a physics tick and run the state machine.
 
         ``lla`` is ``pos_enu`` already converted to (lat, lon, alt) from the mission's
-        origin, when the caller converted every vehicle at once; else it is converted when
-        a position message needs it. ``wind_enu``: the vehicle's (3,) ENU estimate of the
+        origin, or a function that gives it (the caller converts every vehicle at once, on
+        the first call of a tick), called when a position message needs it; None: this
+        vehicle converts its own then. ``wind_enu``: the vehicle's (3,) ENU estimate of the
         wind now, m/s (None keeps the last one; the wind goes out once there is one)."""
         dt = max(0.0, now - self.now)
         self.now = now

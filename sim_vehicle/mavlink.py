@@ -482,8 +482,10 @@ class MavlinkServer:
         state = self.world.state
         ground = self.world.ground(state.positions)
         # One vectorized geodetic conversion for every vehicle (pymap3d costs the same for
-        # one point as for fifty) instead of one per position message.
-        lla = self.frame.to_geodetic(state.positions)
+        # one point as for fifty) instead of one per position message, made only on a tick
+        # on which some vehicle sends its position (0.7 ms here: 500 ticks a wall second
+        # at speedup 10 made it a third of a core).
+        lla = _TickGeodetic(self.frame, state.positions)
         # Every vehicle's own noisy estimate of the wind now (what its WIND / WIND_COV says).
         wind = self.world.wind_estimates()
         for vehicle in self.vehicles:
@@ -494,7 +496,7 @@ class MavlinkServer:
                 state.positions[i],
                 state.velocities[i],
                 float(ground[i]),
-                lla=(float(lla[i, 0]), float(lla[i, 1]), float(lla[i, 2])),
+                lla=functools.partial(lla.of, i),
                 wind_enu=wind[i],
             )
             # Like ArduPilot SITL, a vehicle says nothing until someone listens; its events
@@ -658,3 +660,19 @@ class MavlinkServer:
                 *adsb[i + 1 :],
             ]
             self._broadcast(vehicle, messages)
+
+
+class _TickGeodetic:
+    """Every vehicle's (lat, lon, alt) at one tick, converted in one call the first time
+    a vehicle needs its own (``Autopilot.update``'s ``lla``)."""
+
+    def __init__(self, frame: GeodeticFrame, positions: FloatArray) -> None:
+        self._frame = frame
+        self._positions = positions.copy()
+        self._lla: FloatArray | None = None
+
+    def of(self, i: int) -> tuple[float, float, float]:
+        if self._lla is None:
+            self._lla = self._frame.to_geodetic(self._positions)
+        row = self._lla[i]
+        return float(row[0]), float(row[1]), float(row[2])

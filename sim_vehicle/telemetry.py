@@ -116,10 +116,15 @@ class Telemetry(StartUp):
         return float(lat), float(lon), float(alt)
 
     def _position_lla(self) -> tuple[float, float, float]:
-        """The vehicle's own (lat, lon, alt), converted once per update."""
-        if self._pos_lla is None:
-            self._pos_lla = self._geodetic(self.pos_enu)
-        return self._pos_lla
+        """The vehicle's own (lat, lon, alt), converted once per update (by the caller's
+        function where the update brought one)."""
+        lla = self._pos_lla
+        if lla is None:
+            lla = self._geodetic(self.pos_enu)
+        elif callable(lla):
+            lla = lla()
+        self._pos_lla = lla
+        return lla
 
     def heartbeat(self) -> Message:
         """HEARTBEAT with this flavour's mode encoding and the armed bit."""

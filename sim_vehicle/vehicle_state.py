@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,7 +69,8 @@ class VehicleState:
         """The EKF origin: where LOCAL_POSITION_NED counts from. It stays where the vehicle
         booted; ArduCopter moves home (not the origin) to where it arms."""
         self.pos_enu: FloatArray = self.home_enu.copy()
-        self._pos_lla: tuple[float, float, float] | None = None
+        self._pos_lla: tuple[float, float, float] | Callable[[], tuple[float, float, float]] | None
+        self._pos_lla = None
         self.vel_enu: FloatArray = np.zeros(3)
         self.wind_enu: FloatArray | None = None
         """(3,) ENU m/s: the vehicle's estimate of the wind (the air's velocity) now, as its
