@@ -12,7 +12,7 @@ run with validation trains exactly as one without.
 
 With ``learning.validation_background`` (the default) the scores are flown in a worker
 process of their own while training goes on: on a 2-core machine the spare core flies them
-(an intermittent run's seven scores on 20 maps took about 150 s of its ~920 s in line).
+(an intermittent run's seven scores on 20 maps: 929 s in line, 771 s beside it).
 The scores are the same either way (a fresh policy of the same weights on the same maps);
 they are taken in the order they were asked for, so ties still go to the earlier model, and
 training waits only for the last.
