@@ -413,7 +413,8 @@ class Learning(_Section):
     """Training episodes between two validations (``validation_maps``)."""
     validation_background: bool = True
     """Fly the validations in a worker process while training goes on (the same scores;
-    training waits only for the last); false: in line."""
+    training waits only for the last), where the run scores during training (more
+    episodes than ``validation_period``); false: in line."""
     torch_threads: Annotated[int, Field(ge=1)] = 1
     """torch intra-op threads; 1 by default (two collapse when the other core is busy)."""
 

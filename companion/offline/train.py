@@ -120,7 +120,13 @@ def train(
     with contextlib.ExitStack() as stack, csv_path.open("w", newline="") as fh:
         validation = None
         if mission.learning.validation_maps:
-            validation = stack.enter_context(Validation(mission, run.obs_dim, seed, out_dir))
+            # A worker pays off only where the run also scores during training.
+            background = mission.learning.validation_background and (
+                episodes > mission.learning.validation_period
+            )
+            validation = stack.enter_context(
+                Validation(mission, run.obs_dim, seed, out_dir, background)
+            )
             validation.submit(0, run.deployed())
 
         def validated(wait: bool = False) -> None:

@@ -12,7 +12,9 @@ run with validation trains exactly as one without.
 
 With ``learning.validation_background`` (the default) the scores are flown in a worker
 process of their own while training goes on: on a 2-core machine the spare core flies them
-(an intermittent run's seven scores on 20 maps: 929 s in line, 771 s beside it).
+(an intermittent run's seven scores on 20 maps: 929 s in line, 771 s beside it). A run with
+no score between its first and its last (no more episodes than ``validation_period``) flies
+them in line: starting the worker costs a few seconds.
 The scores are the same either way (a fresh policy of the same weights on the same maps);
 they are taken in the order they were asked for, so ties still go to the earlier model, and
 training waits only for the last.
@@ -43,7 +45,11 @@ class Validation:
     """One training run's validation (``validation_maps`` > 0): its scores
     (``validation.csv``) and the best model."""
 
-    def __init__(self, mission: Mission, obs_dim: int, seed: int, out_dir: Path) -> None:
+    def __init__(
+        self, mission: Mission, obs_dim: int, seed: int, out_dir: Path, background: bool
+    ) -> None:
+        """``background``: fly the scores in a worker process (``validation_background``,
+        where the run scores during training too)."""
         learning = mission.learning
         self.mission = mission
         self.maps = learning.validation_maps
@@ -61,7 +67,7 @@ class Validation:
         self._pool: ProcessPoolExecutor | None = None
         self._policy: ActorCritic | None = None
         setup = (mission, obs_dim, seed, learning.torch_threads)
-        if learning.validation_background:
+        if background:
             self._pool = ProcessPoolExecutor(
                 1,
                 mp_context=multiprocessing.get_context("spawn"),
