@@ -307,3 +307,34 @@ def test_steps_out_of_reach_of_any_collision_skip_the_checks_and_fly_the_same(
     assert any((r.collided & ~r.nearest_is_uav).any() for r in checked)
     assert any((r.collided & r.nearest_is_uav).any() for r in checked)
     assert 0.1 < np.mean(skipped) < 0.95  # and the skip was taken, but not always
+
+
+def test_a_uav_flown_straight_at_a_tower_is_caught_at_the_same_sub_step_with_the_skip(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Start points 5 cm apart along a straight line at a tower: whichever fraction of a
+    decision step's reach the UAV is from contact when the step begins, the skip never
+    hides the sub-step at which it touches."""
+    from sim_vehicle import swarm as swarm_module
+
+    real = swarm_module.out_of_reach
+
+    def crash_positions(skip: bool) -> list[list[float]]:
+        monkeypatch.setattr(swarm_module, "out_of_reach", real if skip else lambda *a: False)
+        swarm = Swarm(open_field(), np.random.default_rng(0))
+        tower_map = hand_made(swarm, [[20.0, 0.0]], radius=1.0)
+        out = []
+        for start in np.arange(0.0, 2.0, 0.05):
+            swarm.reset(
+                positions=[[start, 0.0, 20.0], [0.0, 30.0, 20.0], [-30.0, 0.0, 20.0]],
+                map_state=tower_map,
+            )
+            for _ in range(15):
+                r = swarm.step(np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+                if r.collided[0]:
+                    break
+            assert r.collided[0]
+            out.append(r.positions[0].tolist())
+        return out
+
+    assert crash_positions(skip=True) == crash_positions(skip=False)
