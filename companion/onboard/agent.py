@@ -240,6 +240,11 @@ class Agent:
             self._release()
         if end_reason in ("arrived", "time_limit", "stopped"):
             self._finish()
+        if self.learner is not None:
+            # An update still out is counted in this flight's summary and log.
+            self.learner.settle()
+            for diagnostics in self.learner.take_diagnostics():
+                self._event("ppo_update", **diagnostics)
         with self._shared.lock:
             sent = list(self._shared.sent_wall)
         summary = {

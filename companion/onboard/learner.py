@@ -235,6 +235,18 @@ class OnboardLearner:
         self._experience = 0
         self.uploads += 1
 
+    def settle(self) -> None:
+        """Wait for the update with the learner process, if one is out, and take it in (a
+        flight's end: its summary and log then count it). The first update of a flight
+        waits for the process to start (importing torch: seconds on a busy computer), so
+        a short flight can end with it still out."""
+        if self._proc is None:
+            return
+        try:
+            self._take_running_update(self._proc)
+        except LearnerFailed as err:
+            self._failed(err)
+
     def end_episode(self, episode: int) -> None:
         """After episode ``episode`` (0-based): the decision left without a next state is
         dropped and a running update is waited for and taken in. With ``rounds="episode"``,
@@ -242,11 +254,7 @@ class OnboardLearner:
         and, on a synchronous server, the round's global model is waited for up to the
         round's deadline and adopted; the next episode flies on it."""
         self._last = None
-        if self._proc is not None:
-            try:
-                self._take_running_update(self._proc)
-            except LearnerFailed as err:
-                self._failed(err)
+        self.settle()
         fed = self.mission.federation
         if self.rounds != "episode" or self.federation is None or (episode + 1) % fed.round_period:
             return  # ("update": the updates went up as they came)

@@ -15,6 +15,7 @@ from fedhelpers import ServerFactory, nudged, small_model, token
 from fedserver.client import FedClient, Rejected, RetryPolicy, Unreachable
 from fedserver.codec import checksum, encode
 from fedserver.strategy import fedavg
+from fedserver.weights import NamedArrays
 from fedserver.wire import MEDIA_TYPES, encode_wire
 
 
@@ -89,17 +90,31 @@ def test_participation_ratio_is_honoured_over_many_rounds(serve: ServerFactory) 
     assert clients["uav1"].status()["rejected"] == refused
 
 
+def upload_to_open_round(client: FedClient, arrays: NamedArrays) -> int:
+    """Upload (base version 0) to the open round; its id. With a short deadline an empty
+    round may close before the upload gets there on a busy host (the deadline counts from
+    its opening until its first upload), and the next one is open then."""
+    for _ in range(5):
+        rid = int(client.status()["round"]["round_id"])
+        try:
+            client.upload(arrays, base_version=0, experience=1.0, round_id=rid)
+            return rid
+        except Rejected as late:
+            assert late.code == "round_closed"
+    pytest.fail("no upload reached an open round in 5 tries")
+
+
 def test_deadline_with_a_missing_client(serve: ServerFactory) -> None:
     server = serve(clients=3, overrides=["federation.server.round_deadline_s=1.0"])
     c1, c2, _ = clients_of(server.url)
     m1, m2 = nudged(small_model(), 0.01), nudged(small_model(), 0.03)
-    c1.upload(m1, base_version=0, experience=1.0, round_id=0)
-    c2.upload(m2, base_version=0, experience=1.0, round_id=0)
+    rid = upload_to_open_round(c1, m1)
+    c2.upload(m2, base_version=0, experience=1.0, round_id=rid)
     assert c1.status()["round"]["uploaded"] == ["uav1", "uav2"]
 
-    wait_for(lambda: c1.round(0)["status"] != "open", timeout=5.0)
+    wait_for(lambda: c1.round(rid)["status"] != "open", timeout=5.0)
 
-    info = c1.round(0)
+    info = c1.round(rid)
     assert info["status"] == "aggregated" and "2 of 3" in info["note"]
     model = c1.fetch_model()
     assert model is not None and model.version == 1
@@ -114,17 +129,17 @@ def test_deadline_without_quorum_closes_the_round_without_a_model(serve: ServerF
         overrides=["federation.server.round_deadline_s=0.5", "federation.server.quorum=2"],
     )
     c1 = clients_of(server.url)[0]
-    c1.upload(nudged(small_model(), 0.01), base_version=0, experience=1.0, round_id=0)
+    rid = upload_to_open_round(c1, nudged(small_model(), 0.01))
 
-    wait_for(lambda: c1.round(0)["status"] != "open", timeout=5.0)
+    wait_for(lambda: c1.round(rid)["status"] != "open", timeout=5.0)
 
-    info = c1.round(0)
+    info = c1.round(rid)
     assert info["status"] == "failed" and info["new_version"] is None
-    assert "quorum 2" in info["note"]
+    assert "quorum 2" in info["note"] and "1 of 3 uploads" in info["note"]
     st = c1.status()
-    assert st["version"] == 0 and st["round"]["round_id"] >= 1  # the next round is open
+    assert st["version"] == 0 and st["round"]["round_id"] > rid  # the next round is open
     with pytest.raises(Rejected) as err:  # the failed round takes nothing more
-        c1.upload(nudged(small_model(), 0.02), base_version=0, experience=1.0, round_id=0)
+        c1.upload(nudged(small_model(), 0.02), base_version=0, experience=1.0, round_id=rid)
     assert err.value.status == 409 and err.value.code == "round_closed"
 
 
