@@ -88,8 +88,15 @@ def wind_enu(msg: Any) -> np.ndarray:
 
 
 def rate(samples: list[tuple[float, Any, np.ndarray]]) -> float:
-    """Messages per vehicle second between the first and the last sample."""
-    return (len(samples) - 1) / (samples[-1][0] - samples[0][0])
+    """Messages per vehicle second: by the vehicle's own stamps where the message carries
+    one (WIND_COV's ``time_usec``), else by the times of receipt, as the inverse of the
+    least-squares interval (a busy host delays the client's reads now and then, and the
+    first and last receipt alone were off by up to 5%)."""
+    times = np.array(
+        [msg.time_usec / 1e6 if hasattr(msg, "time_usec") else t for t, msg, _ in samples]
+    )
+    interval = np.polyfit(np.arange(len(times)), times, 1)[0]
+    return float(1.0 / interval)
 
 
 def test_ardupilot_sends_wind_in_extra3_at_the_rate_asked(watched: list[Watched]) -> None:

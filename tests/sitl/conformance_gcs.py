@@ -79,8 +79,8 @@ class Gcs:
     def now(self) -> float:
         """Vehicle seconds since boot, as best known: the newest stamp, run on at the
         speedup. While stamped streams flow (a stamp every 0.25 s at most), it runs on by
-        EXTRAPOLATION_S at most: a host stall that holds the vehicle's clock back (sim_vehicle
-        shares this process) must not move ours ahead of it."""
+        EXTRAPOLATION_S at most: a host stall that holds the vehicle's clock back (an
+        in-process sim_vehicle) must not move ours ahead of it."""
         wall = time.monotonic() - self._stamp_wall
         ahead = wall * self.speedup
         if self._streamed and wall < STREAM_GAP_WALL_S:

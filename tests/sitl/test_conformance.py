@@ -20,6 +20,8 @@ prints the comparison as the markdown table of docs/sim_vehicle.md.
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -29,13 +31,14 @@ from typing import Any
 
 import conformance_scenarios as cs
 import pytest
+import yaml
 from sitlhelpers import ARDUCOPTER, ArduSitl, skip_reason
 
 from missions import Mission, load_mission
-from sim_vehicle.mavlink import MavlinkServer, PortPlan, free_base
+from sim_vehicle.mavlink import free_base
 
 SPEEDUP = 10.0
-"""Both targets; the SITL keeps up at 10 here (``test_the_sitl_keeps_up_with_its_speedup``)."""
+"""The SITL's; it keeps up at 10 here (``test_the_sitl_keeps_up_with_its_speedup``)."""
 HOME = (36.3725, 127.3620, 60.0, 0.0)
 """The SITL's --home, and sim_vehicle's mission origin."""
 OPEN_WORLD = {
@@ -81,30 +84,46 @@ def conformance_mission() -> Mission:
 
 
 class SimTargets:
-    """sim_vehicle servers, one cold one per session, ArduPilot flavour, SITL profile."""
+    """sim_vehicle servers, one cold one per session, ArduPilot flavour, SITL profile.
 
-    def __init__(self) -> None:
-        self.servers: list[MavlinkServer] = []
+    Each is a ``sim-vehicle`` process of its own, as each SITL is: served from this one,
+    the simulator's physics and the ground station shared one interpreter, and on a busy
+    host a setpoint came up to 2 vehicle seconds late at speedup 10 (the velocity step's
+    speeds read 0 where the SITL's were 0.55-1.55 m/s)."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.workdir = workdir
+        self.procs: list[subprocess.Popen[str]] = []
+        self.mission_file = workdir / "conformance.yaml"
+        self.mission_file.write_text(yaml.safe_dump(conformance_mission().model_dump(mode="json")))
 
     def start(self) -> str:
         self.stop()  # one cold vehicle at a time
         base = free_base(10, 1)
-        server = MavlinkServer(
-            conformance_mission(),
-            n_vehicles=1,
-            flavour="ardupilot",
-            speedup=SPEEDUP,
-            ports=PortPlan(base, 10, None, None),
-            payload_rate=0.0,  # the payload is the simulator's own; the SITL has none
-            profile="arducopter-sitl",
+        args = ["--mission", str(self.mission_file), "-n", "1", "--flavour", "ardupilot"]
+        args += ["--speedup", str(SPEEDUP), "--base-port", str(base), "--udp-port", "off"]
+        args += ["--udp-server-port", "off", "--payload-rate", "0"]  # the SITL has no payload
+        args += ["--profile", "arducopter-sitl"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "sim_vehicle", *args], stdout=subprocess.PIPE, text=True
         )
-        self.servers.append(server)
-        server.start()
+        self.procs.append(proc)
+        assert proc.stdout is not None
+        banner = proc.stdout.readline()  # printed once it serves
+        assert banner.startswith("sim-vehicle: 1 ardupilot"), banner
         return f"tcp:127.0.0.1:{base}"
 
     def stop(self) -> None:
-        for server in self.servers:
-            server.stop()
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
 
 
 class SitlTargets:
@@ -126,8 +145,8 @@ class SitlTargets:
 
 
 @pytest.fixture(scope="module")
-def sim() -> Iterator[Runs]:
-    targets = SimTargets()
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
+    targets = SimTargets(tmp_path_factory.mktemp("sim_vehicle"))
     try:
         yield run_target(targets.start, SPEEDUP)
     finally:
@@ -470,7 +489,7 @@ def markdown(sitl: Runs | None, sim: Runs) -> str:
 
 
 if __name__ == "__main__":
-    sim_targets = SimTargets()
+    sim_targets = SimTargets(Path(tempfile.mkdtemp()))
     try:
         ours = run_target(sim_targets.start, SPEEDUP)
     finally:
