@@ -336,6 +336,12 @@ class Episode(_Section):
     """The readings the likelihood arrival test weighs: ``own``, the UAV's last 30;
     ``swarm``, those and each other UAV's last 30 (in flight, shared over the swarm link
     as GAS_READ, docs/payload.md)."""
+    likelihood_approach: bool = False
+    """The last metres follow the likelihood test's posterior: a UAV that counted a hit in
+    its last 5 readings, where the posterior over the source on the test's 1 m grid is sure
+    (standard deviation 1.5 m at most), flies toward its mean instead of the policy's move
+    (every policy alike, before the safety rules; companion.core.likelihood_arrival).
+    Needs the likelihood test on."""
     concentration_arrival: bool = True
     """The concentration test (a mean reading at the arrival level) declares arrival;
     false leaves arrival to the likelihood test (and the swarm's, if on). In an
@@ -608,6 +614,11 @@ class Mission(_Section):
             raise ValueError(
                 "episode.concentration_arrival: false leaves no on-board arrival test; "
                 "set episode.arrival_likelihood (or episode.peer_arrival_fraction)"
+            )
+        if ep.likelihood_approach and not ep.arrival_likelihood:
+            raise ValueError(
+                "episode.likelihood_approach: true needs the likelihood arrival test on "
+                "(episode.arrival_likelihood > 0)"
             )
         if ep.arrival_likelihood_readings == "swarm" and not ep.arrival_likelihood:
             raise ValueError(

@@ -25,6 +25,13 @@ With ``episode.arrival_likelihood_readings: swarm`` the test weighs every UAV's 
 flight those its peers sent (GAS_READ, :meth:`LikelihoodArrival.hear`, kept per peer as
 the offline flight keeps each row). The gate stays on the UAV's own reading.
 
+With ``episode.likelihood_approach`` the same posterior steers the last metres (every
+policy alike, before the safety rules): a UAV that counted a hit in its last
+``APPROACH_RECENT`` readings, where the posterior is sure (standard deviation at most
+``APPROACH_SPREAD``), flies the move most nearly toward its mean (:meth:`LikelihoodArrival.
+steer`). The planners' beliefs have 2-4 m cells and the policies no finer sense of where the
+source is, so UAVs came within th_succ and left, or hovered a metre outside it.
+
 Measured on the intermittent checkpoint (belief state) and 30 unseen maps, greedy:
 success rose from 36% to 57% at probability 0.9 (51% at 0.8, 49% at 0.7), the share of
 UAVs declared from 38% to 59%, and 92% of the declared were truly within th_succ (91%
@@ -40,6 +47,7 @@ from collections import deque
 import numpy as np
 from scipy.special import logsumexp
 
+from companion.core.actions import DIRECTIONS, STAY
 from companion.core.search_policies import SearchInputs, WindTracker
 from missions import Mission
 from swarm_common.plume import ARRIVAL_RADIUS_FRACTION
@@ -56,10 +64,19 @@ HALF_WIDTH = 6.0
 """Horizontal half-width of the grid around the UAV, metres."""
 HALF_HEIGHT = 4.0
 """Vertical half-height of the grid around the UAV, metres."""
+APPROACH_RECENT = 5
+"""The approach (``episode.likelihood_approach``) steers a UAV that counted a hit in this
+many of its latest readings..."""
+APPROACH_SPREAD = 1.5
+"""... where the posterior's standard deviation (metres, 3D) is at most this..."""
+APPROACH_HOLD = 1.0
+"""... toward the posterior's mean, or it stays where that is this close (metres)."""
 WIND_TAU_S = 8.0
 """Smoothing of the wind estimate, seconds (as the belief state's)."""
 _MIN_DISTANCE = 0.1
 """Metres: the model's 1/d is held finite at the source."""
+_UNIT_DIRECTIONS = DIRECTIONS / np.maximum(np.linalg.norm(DIRECTIONS, axis=1), 1e-12)[:, None]
+"""The moves' unit directions (stay: zero, never the most nearly toward)."""
 
 
 class LikelihoodArrival:
@@ -90,6 +107,8 @@ class LikelihoodArrival:
         self._grid_squared = (self.grid**2).sum(axis=1)
         self._grid_minus_twice = -2.0 * self.grid
         self.wind = WindTracker(np.asarray(plume.wind, dtype=np.float64), WIND_TAU_S)
+        self.approach = mission.episode.likelihood_approach
+        """Compute :attr:`toward` on every update (``episode.likelihood_approach``)."""
         self.reset(0)
 
     def reset(self, n: int) -> None:
@@ -98,6 +117,9 @@ class LikelihoodArrival:
         self._positions = np.full((n, WINDOW, 3), np.nan)
         self._hits = np.zeros((n, WINDOW))
         self._next = np.zeros(n, dtype=np.int64)
+        self.toward = np.full((n, 3), np.nan)
+        """(n, 3) after :meth:`update` with the approach on: the offset from each UAV to the
+        posterior's mean where it is sure, NaN elsewhere (:meth:`steer`)."""
         self._heard: dict[int, deque[tuple[np.ndarray, float]]] = {}
         """In flight, each peer's last ``WINDOW`` readings: (ENU position, hits)."""
 
@@ -128,15 +150,53 @@ class LikelihoodArrival:
             self._positions[i, slot] = positions[i]
             self._hits[i, slot] = max(0.0, round(float(gas[i].sum()) * self.per_hit))
             self._next[i] += 1
+        self.toward[:] = np.nan
         for i in np.flatnonzero(live):
             if gas[i].mean() >= self.gate:
                 mass = self.mass_near(int(i), positions[i], winds[i], gas.shape[1])
                 fired[i] = mass >= self.probability
+            if self.approach and not fired[i] and self._hit_lately(int(i)):
+                p = self.posterior(int(i), positions[i], winds[i], gas.shape[1])
+                mean = p @ self.grid
+                spread = math.sqrt(float(p @ ((self.grid - mean) ** 2).sum(axis=1)))
+                if spread <= APPROACH_SPREAD:
+                    self.toward[i] = mean
         return fired
+
+    def _hit_lately(self, row: int) -> bool:
+        """UAV ``row`` counted a hit in one of its latest ``APPROACH_RECENT`` readings."""
+        taken = min(int(self._next[row]), APPROACH_RECENT)
+        slots = (self._next[row] - 1 - np.arange(taken)) % WINDOW
+        return bool((self._hits[row, slots] > 0).any())
+
+    def steer(self, actions: np.ndarray) -> np.ndarray:
+        """(n,) ``actions`` with the approach's where the posterior is sure (:attr:`toward`):
+        the move most nearly toward its mean, or stay within ``APPROACH_HOLD`` of it."""
+        out = np.asarray(actions, dtype=np.int64).copy()
+        for i in np.flatnonzero(np.isfinite(self.toward[:, 0])):
+            offset = self.toward[i]
+            distance = float(np.linalg.norm(offset))
+            if distance <= APPROACH_HOLD:
+                out[i] = STAY
+            else:
+                out[i] = int(np.argmax(_UNIT_DIRECTIONS @ (offset / distance)))
+        return out
 
     def mass_near(self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int) -> float:
         """The posterior probability that the source lies within 0.9 th_succ of ``here``,
         from UAV ``row``'s kept readings."""
+        posterior = self.log_posterior(row, here, wind, sensors)
+        return float(np.exp(logsumexp(posterior[self.near])))
+
+    def posterior(self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int) -> np.ndarray:
+        """(C,) the posterior over the grid's candidate sources around ``here``."""
+        return np.exp(self.log_posterior(row, here, wind, sensors))
+
+    def log_posterior(
+        self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int
+    ) -> np.ndarray:
+        """(C,) the log posterior over the grid's candidate sources (offsets ``grid`` from
+        ``here``), from UAV ``row``'s kept readings, a flat prior."""
         taken, hits = self._kept(row)
         # Reading r's offset from candidate c is a_r - g_c (a: from the UAV, g: the grid's
         # offsets): the squared distance |a|^2 - 2 a.g + |g|^2 (off by under 1e-11 m^2, the
@@ -161,8 +221,7 @@ class LikelihoodArrival:
         # Most readings count no hit: the log of the rate only where one did.
         counted = hits > 0
         log_like = hits[counted] @ np.log(rate[counted]) - rate.sum(axis=0)
-        posterior = log_like - logsumexp(log_like)
-        return float(np.exp(logsumexp(posterior[self.near])))
+        return log_like - logsumexp(log_like)
 
     def _kept(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         """(m, 3) positions and (m,) hits the test weighs for UAV ``row``: its own kept

@@ -131,9 +131,12 @@ class Flight:
         """Fly one decision period with the policy's actions for every UAV."""
         ep = self.mission.episode
         live = self.live
+        wanted = np.where(live, np.asarray(policy_actions, dtype=np.int64), STAY)
+        if self.likelihood is not None and self.likelihood.approach:
+            wanted = self.likelihood.steer(wanted)  # the last metres (likelihood_approach)
         actions = safe_actions(
             self.mission,
-            np.where(live, np.asarray(policy_actions, dtype=np.int64), STAY),
+            wanted,
             velocities=self.readings.velocities,
             nearest_offset=self.readings.nearest_offset,
             nearest_clearance=self.readings.nearest_clearance,
@@ -198,14 +201,16 @@ class Flight:
         self.reached_step[newly] = self.t
 
     def _declare(self) -> None:
+        likely = np.zeros(self.n, dtype=bool)
+        if self.likelihood is not None and (self.arrival == "onboard" or self.likelihood.approach):
+            # Also under the truth's arrival with the approach on: it steers from the test.
+            r = self.readings
+            inputs = SearchInputs(r.gas, r.positions, r.wind, self.time_s, self.live)
+            likely = self.likelihood.update(inputs)
         if self.arrival == "truth":
             test = self._within()
         else:
-            test = onboard_arrived(self.readings.gas, self.cfg) | self._peer_arrived()
-            if self.likelihood is not None:
-                r = self.readings
-                inputs = SearchInputs(r.gas, r.positions, r.wind, self.time_s, self.live)
-                test |= self.likelihood.update(inputs)
+            test = onboard_arrived(self.readings.gas, self.cfg) | self._peer_arrived() | likely
         newly = test & ~self.declared & ~self.crashed
         self.declared |= newly
         self.declared_true[newly] = self._within()[newly]

@@ -493,7 +493,8 @@ class Agent:
                 self._command(np.zeros(3))
                 continue
             wanted, logp, value = decided
-            action = self.safe_action(wanted, readings, tel)
+            steered = self._steer(wanted)
+            action = self.safe_action(steered, readings, tel)
             velocity = velocity_setpoints(np.array([action]), self.mission.episode.speed)[0]
             self._command(velocity, send_now=True, tel=tel)
             # Telemetry in (the position this decision used arrived) -> setpoint out.
@@ -510,6 +511,7 @@ class Agent:
                 gas=round(float(np.mean(readings.gas)), 5),
                 score=round(self.tally.score, 4),
                 mode=tel.mode,
+                **({"approach": True} if steered != wanted else {}),
             )
 
     def _last_outcome(self, tel: Telemetry, elapsed_s: float) -> None:
@@ -634,6 +636,14 @@ class Agent:
             self.arrived_by = "reading"
         state = build_state(readings, self.cfg, extra)
         return state, arrived
+
+    def _steer(self, action: int) -> int:
+        """The last metres by the likelihood test's posterior (``episode.likelihood_approach``,
+        as offline): its move where the posterior is sure, else ``action``."""
+        likely = None if self.search is None else self.search.likelihood
+        if likely is None or not likely.approach:
+            return action
+        return int(likely.steer(np.array([action]))[0])
 
     def safe_action(self, action: int, readings: LiveReadings, tel: Telemetry) -> int:
         """The offline episode's safety rules (``companion.core.step.safe_actions``) for this UAV,

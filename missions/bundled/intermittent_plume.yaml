@@ -40,6 +40,10 @@ episode:
   peer_arrival_fraction: 0.0
   arrival_likelihood: 0.9
   arrival_likelihood_readings: swarm
+  # The last metres follow that test's posterior (its 1 m grid), for every policy: where it
+  # is sure, a UAV that counted a hit lately flies toward the source it places. Infotaxis
+  # with a shared belief: 87.8% -> 98.9% on 30 unseen maps (docs/results.md).
+  likelihood_approach: true
 # Beyond the paper (docs/perception.md): the guided state (the search state's wind, memory
 # of detections and the swarm's shared ones, a summary of the UAV's belief over where the
 # source is, and the move its own infotaxis would make), the progress reward, training's

@@ -10,7 +10,7 @@ import pytest
 from scipy.special import pdtr
 from telemetryhelpers import FLYING
 
-from companion.core.actions import DIRECTIONS
+from companion.core.actions import DIRECTIONS, STAY
 from companion.core.belief import BeliefSettings, poisson_below, tracked_belief
 from companion.core.infotaxis import GuidedBelief, Infotaxis, InfotaxisSettings
 from companion.core.likelihood_arrival import LikelihoodArrival
@@ -548,3 +548,117 @@ def test_the_likelihood_tests_mass_is_the_posterior_under_the_plumes_own_mean() 
 
     assert 0.01 < expected < 0.99  # a mass that tells the grid's cells apart
     np.testing.assert_allclose(test.mass_near(0, here, wind, sensors), expected, rtol=1e-9)
+
+
+# -- the last metres by the likelihood test's posterior (episode.likelihood_approach) ------
+
+
+def approach_along(path: np.ndarray, mission: Mission, seed: int = 0) -> list[np.ndarray]:
+    """Fly (steps, 3) offsets from the source through the mission's likelihood test (the
+    readings sampled from the real plume model); the test's ``toward`` at every step."""
+    source = np.array([0.0, 0.0, mission.world.sources[0].height])
+    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
+    offsets = perception_config(mission, 1.0).sensor_offsets
+    level = arrival_concentration(plume, source, 0.9 * mission.episode.success_threshold)
+    test = LikelihoodArrival(mission, level)
+    test.reset(1)
+    rng = np.random.default_rng(seed)
+    wind = np.array([[*mission.world.plume.wind, 0.0]])
+    toward = []
+    for t, offset in enumerate(path):
+        here = source + offset
+        gas = plume.sample(here + offsets, rng)[None, :]
+        test.update(SearchInputs(gas, here[None, :], wind, float(t), np.ones(1, dtype=bool)))
+        toward.append(test.toward[0].copy())
+    return toward
+
+
+def test_the_approach_points_at_the_source_the_hits_place_and_only_after_a_hit() -> None:
+    """A UAV circling 4-6 m downwind of the source, outside th_succ: where the posterior is
+    sure, its mean lies toward the source, and the move steered to points there; far out
+    of the plume (no hits) it never steers."""
+    mission = quiet("intermittent_plume", likelihood_approach=True)
+    angles = np.linspace(0.0, 4 * np.pi, 60)
+    path = np.column_stack([5.0 + np.cos(angles), np.sin(angles), np.zeros(60)])
+    toward = approach_along(path, mission)
+    steered = [(p, t) for p, t in zip(path, toward, strict=True) if np.isfinite(t).all()]
+    test = LikelihoodArrival(mission, 1.0)
+
+    assert len(steered) >= 5
+    for here, offset in steered:
+        to_source = -here / np.linalg.norm(here)
+        assert offset @ to_source / np.linalg.norm(offset) > 0.7
+        test.reset(1)
+        test.toward[0] = offset
+        move = DIRECTIONS[test.steer(np.array([0]))[0]]
+        assert move @ to_source > 0.5  # flies at the source, not the stay it was given
+    far = np.column_stack([np.full(20, -30.0), np.linspace(-5, 5, 20), np.zeros(20)])
+    assert not any(np.isfinite(t).all() for t in approach_along(far, mission))
+
+
+def test_a_flight_steers_the_last_metres_and_does_not_learn_from_those_steps() -> None:
+    """Offline: three UAVs 4-6 m downwind of the source whose policy stays there. With the
+    approach on, the flight flies them in once the swarm's hits make the posterior sure,
+    and those steps are not learnable; off, the policy's stay is flown every step."""
+    offsets = [[4.0, -2.0, 0.0], [4.0, 2.0, 0.0], [6.0, 0.0, 0.0]]
+    flown, distance = {}, {}
+    for on in (False, True):
+        mission = quiet("intermittent_plume", likelihood_approach=on)
+        flight = placed_flight(mission, offsets, seed=1)
+        start = flight.readings.source_distance.copy()
+        outcomes = [flight.step(np.full(3, STAY)) for _ in range(20)]
+        flown[on] = [(a, learn) for o in outcomes for a, learn, live in
+                     zip(o.actions, o.learnable, o.live, strict=True) if live]  # fmt: skip
+        distance[on] = (start, flight.readings.source_distance)
+
+    assert flown[False] == [(STAY, True)] * 60
+    steered = [learn for action, learn in flown[True] if action != STAY]
+    assert len(steered) >= 3 and not any(steered)
+    assert (distance[True][1] < distance[True][0] - 1.5).all()  # they came in
+    np.testing.assert_allclose(distance[False][1], distance[False][0], atol=0.3)
+
+
+def test_the_live_agent_steers_where_the_offline_flight_does() -> None:
+    """The live agent's ``_steer`` (its ``LiveSearch``'s test) and the offline test, fed the
+    same readings around the source: the same move at every reading."""
+    level_mission = quiet("intermittent_plume")
+    source = np.array([0.0, 0.0, level_mission.world.sources[0].height])
+    plume = make_plume(level_mission.world.plume, source[None, :], np.ones(1))
+    level = arrival_concentration(plume, source, 2.7)
+    # Own readings, and a probability the test never reaches, so that it steers throughout.
+    mission = quiet(
+        "intermittent_plume",
+        arrival_concentration=level,
+        likelihood_approach=True,
+        arrival_likelihood_readings="own",
+        arrival_likelihood=0.999999,
+    )
+    offsets = perception_config(mission, 1.0).sensor_offsets
+    angles = np.linspace(0.0, 4 * np.pi, 40)
+    path = np.column_stack([4.0 + np.cos(angles), np.sin(angles), np.zeros(40)])
+    rng = np.random.default_rng(5)
+    wind = np.array([*mission.world.plume.wind, 0.0])
+    offline = LikelihoodArrival(mission, level)
+    offline.reset(1)
+    link = MavlinkLink("udpin:127.0.0.1:0", mission)  # a real link, never connected
+    try:
+        agent = Agent(link, mission, FlyOptions(decision_period_s=1.0))
+        assert agent.search is not None
+        agent.search.reset()
+        moves = []
+        for t, offset in enumerate(path):
+            here = source + offset
+            gas = plume.sample(here + offsets, rng)
+            tel = replace(FLYING, pos_enu=here, gas=gas, wind=wind, wind_wall=time.monotonic())
+            live = LiveReadings(gas[None, :], np.zeros((1, 3)), np.full(1, 20.0))
+            agent.observe(live, tel, float(t))
+            inputs = SearchInputs(
+                gas[None, :], here[None, :], wind[None, :], float(t), np.ones(1, bool)
+            )
+            offline.update(inputs)
+            moves.append((agent._steer(0), int(offline.steer(np.array([0]))[0])))
+    finally:
+        link.close()
+
+    assert all(a == b for a, b in moves)
+    assert sum(a != 0 for a, _ in moves) >= 3  # it steered, not only stayed

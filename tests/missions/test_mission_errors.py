@@ -264,6 +264,12 @@ SCHEMA_MISTAKES = [
         ("needs the likelihood arrival test on",),
     ),
     (
+        "the posterior's approach without the likelihood test",
+        "episode:\n  likelihood_approach: true\n",
+        "episode.likelihood_approach",
+        ("needs the likelihood arrival test on",),
+    ),
+    (
         "empty layer widths",
         "learning:\n  actor_hidden: []\n",
         "learning.actor_hidden",
