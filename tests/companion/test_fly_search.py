@@ -311,3 +311,15 @@ def test_two_companions_keep_copies_of_one_shared_belief_from_each_others_readin
     means = np.array([b["mean_en"] for b in beliefs])
     assert np.linalg.norm(means[0] - means[1]) < 4.0, beliefs
     assert all(np.linalg.norm(m - source[:2]) < 12.0 for m in means), (beliefs, source)
+    # The last metres: the likelihood test's posterior (on both UAVs' readings) steered a
+    # move on board (episode.likelihood_approach), and whoever arrived is within th_succ.
+    events = [
+        json.loads(line)
+        for i in range(2)
+        for line in (tmp_path / f"flight{i}.jsonl").read_text().splitlines()
+    ]
+    assert any(e.get("event") == "decision" and e.get("approach") for e in events)
+    threshold = load_mission("intermittent_plume").episode.success_threshold
+    for s in summaries:
+        if s["reached_source"]:
+            assert np.linalg.norm(np.asarray(s["arrived_position_enu"]) - source) <= threshold
