@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -478,19 +479,21 @@ def test_the_likelihood_test_is_refused_for_a_plume_without_hits() -> None:
         load_mission("wind_plume", {"episode.arrival_likelihood": 0.9})
 
 
-def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_does() -> None:
-    """The live agent (``Agent.observe``, its ``LiveSearch``) and the offline test, fed the
-    same readings along the same circle beside the source: the same verdict at the same
-    reading, told as ``arrived_by: likelihood``."""
-    level_mission = quiet("intermittent_plume")
-    source = np.array([0.0, 0.0, level_mission.world.sources[0].height])
-    plume = make_plume(level_mission.world.plume, source[None, :], np.ones(1))
-    level = arrival_concentration(plume, source, 2.7)
-    mission = quiet("intermittent_plume", arrival_concentration=level)
+def live_and_offline(
+    mission: Mission,
+    level: float,
+    path: np.ndarray,
+    seed: int,
+    read: Callable[[Agent, LikelihoodArrival, bool, bool], tuple[object, bool]],
+) -> tuple[list[object], Agent]:
+    """Feed the live agent (``Agent.observe``, its ``LiveSearch``) and an offline
+    ``LikelihoodArrival`` the same readings along (steps, 3) offsets from the source, the
+    plume model's own samples; ``read(agent, offline, arrived, fired)`` after each reading
+    gives a value and whether to stop there."""
+    source = np.array([0.0, 0.0, mission.world.sources[0].height])
+    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
     offsets = perception_config(mission, 1.0).sensor_offsets
-    angles = np.linspace(0.0, 2 * np.pi, 30)
-    path = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(30)])
-    rng = np.random.default_rng(2)
+    rng = np.random.default_rng(seed)
     wind = np.array([*mission.world.plume.wind, 0.0])
     offline = LikelihoodArrival(mission, level)
     offline.reset(1)
@@ -499,7 +502,7 @@ def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_do
         agent = Agent(link, mission, FlyOptions(decision_period_s=1.0))
         assert agent.search is not None
         agent.search.reset()
-        verdicts = []
+        values = []
         for t, offset in enumerate(path):
             here = source + offset
             gas = plume.sample(here + offsets, rng)
@@ -509,11 +512,30 @@ def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_do
             inputs = SearchInputs(
                 gas[None, :], here[None, :], wind[None, :], float(t), np.ones(1, bool)
             )
-            verdicts.append((arrived, bool(offline.update(inputs)[0])))
-            if arrived:
+            fired = bool(offline.update(inputs)[0])
+            value, stop = read(agent, offline, arrived, fired)
+            values.append(value)
+            if stop:
                 break
     finally:
         link.close()
+    return values, agent
+
+
+def test_the_live_agent_declares_by_the_likelihood_test_where_the_offline_one_does() -> None:
+    """The live agent and the offline test, fed the same readings along the same circle
+    beside the source: the same verdict at the same reading, told as
+    ``arrived_by: likelihood``."""
+    level_mission = quiet("intermittent_plume")
+    source = np.array([0.0, 0.0, level_mission.world.sources[0].height])
+    plume = make_plume(level_mission.world.plume, source[None, :], np.ones(1))
+    level = arrival_concentration(plume, source, 2.7)
+    mission = quiet("intermittent_plume", arrival_concentration=level)
+    angles = np.linspace(0.0, 2 * np.pi, 30)
+    path = np.column_stack([np.cos(angles), 2.0 + np.sin(angles), -np.ones(30)])
+    verdicts, agent = live_and_offline(
+        mission, level, path, 2, lambda agent, offline, arrived, fired: ((arrived, fired), arrived)
+    )
 
     assert verdicts[-1] == (True, True)
     assert all(a == b for a, b in verdicts)
@@ -633,32 +655,18 @@ def test_the_live_agent_steers_where_the_offline_flight_does() -> None:
         arrival_likelihood_readings="own",
         arrival_likelihood=0.999999,
     )
-    offsets = perception_config(mission, 1.0).sensor_offsets
     angles = np.linspace(0.0, 4 * np.pi, 40)
     path = np.column_stack([4.0 + np.cos(angles), np.sin(angles), np.zeros(40)])
-    rng = np.random.default_rng(5)
-    wind = np.array([*mission.world.plume.wind, 0.0])
-    offline = LikelihoodArrival(mission, level)
-    offline.reset(1)
-    link = MavlinkLink("udpin:127.0.0.1:0", mission)  # a real link, never connected
-    try:
-        agent = Agent(link, mission, FlyOptions(decision_period_s=1.0))
-        assert agent.search is not None
-        agent.search.reset()
-        moves = []
-        for t, offset in enumerate(path):
-            here = source + offset
-            gas = plume.sample(here + offsets, rng)
-            tel = replace(FLYING, pos_enu=here, gas=gas, wind=wind, wind_wall=time.monotonic())
-            live = LiveReadings(gas[None, :], np.zeros((1, 3)), np.full(1, 20.0))
-            agent.observe(live, tel, float(t))
-            inputs = SearchInputs(
-                gas[None, :], here[None, :], wind[None, :], float(t), np.ones(1, bool)
-            )
-            offline.update(inputs)
-            moves.append((agent._steer(0), int(offline.steer(np.array([0]))[0])))
-    finally:
-        link.close()
+    moves, _ = live_and_offline(
+        mission,
+        level,
+        path,
+        5,
+        lambda agent, offline, arrived, fired: (
+            (agent._steer(0), int(offline.steer(np.array([0]))[0])),
+            False,
+        ),
+    )
 
     assert all(a == b for a, b in moves)
     assert sum(a != 0 for a, _ in moves) >= 3  # it steered, not only stayed
