@@ -299,11 +299,12 @@ def test_infotaxis_move_values_on_a_sharp_belief_skip_only_cells_that_change_not
 # -- the likelihood arrival test (episode.arrival_likelihood) ------------------------------
 
 
-def hits_along(path: np.ndarray, seed: int = 0) -> tuple[list[bool], int]:
-    """Fly (steps, 3) offsets from the source of the quiet intermittent mission through its
-    likelihood test, the readings sampled from the real plume model; what fired, step by
-    step, and how many readings reached the test's gate (those it ran on)."""
-    mission = quiet("intermittent_plume")
+def along(
+    path: np.ndarray, mission: Mission, seed: int = 0
+) -> tuple[list[bool], int, list[np.ndarray]]:
+    """Fly (steps, 3) offsets from the source through ``mission``'s likelihood test, the
+    readings sampled from the real plume model: what fired, step by step, how many readings
+    reached the test's gate (those it ran on), and its ``toward`` at every step."""
     source = np.array([0.0, 0.0, mission.world.sources[0].height])
     plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
     offsets = perception_config(mission, 1.0).sensor_offsets
@@ -312,13 +313,20 @@ def hits_along(path: np.ndarray, seed: int = 0) -> tuple[list[bool], int]:
     test.reset(1)
     rng = np.random.default_rng(seed)
     wind = np.array([[*mission.world.plume.wind, 0.0]])
-    fired, gated = [], 0
+    fired, gated, toward = [], 0, []
     for t, offset in enumerate(path):
         here = source + offset
         gas = plume.sample(here + offsets, rng)[None, :]
         inputs = SearchInputs(gas, here[None, :], wind, float(t), np.ones(1, dtype=bool))
         fired.append(bool(test.update(inputs)[0]))
         gated += int(gas.mean() >= test.gate)
+        toward.append(test.toward[0].copy())
+    return fired, gated, toward
+
+
+def hits_along(path: np.ndarray, seed: int = 0) -> tuple[list[bool], int]:
+    """:func:`along` on the quiet intermittent mission: what fired, and how often gated."""
+    fired, gated, _ = along(path, quiet("intermittent_plume"), seed)
     return fired, gated
 
 
@@ -576,23 +584,8 @@ def test_the_likelihood_tests_mass_is_the_posterior_under_the_plumes_own_mean() 
 
 
 def approach_along(path: np.ndarray, mission: Mission, seed: int = 0) -> list[np.ndarray]:
-    """Fly (steps, 3) offsets from the source through the mission's likelihood test (the
-    readings sampled from the real plume model); the test's ``toward`` at every step."""
-    source = np.array([0.0, 0.0, mission.world.sources[0].height])
-    plume = make_plume(mission.world.plume, source[None, :], np.ones(1))
-    offsets = perception_config(mission, 1.0).sensor_offsets
-    level = arrival_concentration(plume, source, 0.9 * mission.episode.success_threshold)
-    test = LikelihoodArrival(mission, level)
-    test.reset(1)
-    rng = np.random.default_rng(seed)
-    wind = np.array([[*mission.world.plume.wind, 0.0]])
-    toward = []
-    for t, offset in enumerate(path):
-        here = source + offset
-        gas = plume.sample(here + offsets, rng)[None, :]
-        test.update(SearchInputs(gas, here[None, :], wind, float(t), np.ones(1, dtype=bool)))
-        toward.append(test.toward[0].copy())
-    return toward
+    """The likelihood test's ``toward`` at every step of :func:`along`."""
+    return along(path, mission, seed)[2]
 
 
 def test_the_approach_points_at_the_source_the_hits_place_and_only_after_a_hit() -> None:
