@@ -152,11 +152,14 @@ class LikelihoodArrival:
             self._next[i] += 1
         self.toward[:] = np.nan
         for i in np.flatnonzero(live):
+            log_p = None  # one posterior per UAV and reading, for the test and the approach
             if gas[i].mean() >= self.gate:
-                mass = self.mass_near(int(i), positions[i], winds[i], gas.shape[1])
-                fired[i] = mass >= self.probability
+                log_p = self.log_posterior(int(i), positions[i], winds[i], gas.shape[1])
+                fired[i] = float(np.exp(logsumexp(log_p[self.near]))) >= self.probability
             if self.approach and not fired[i] and self._hit_lately(int(i)):
-                p = self.posterior(int(i), positions[i], winds[i], gas.shape[1])
+                if log_p is None:
+                    log_p = self.log_posterior(int(i), positions[i], winds[i], gas.shape[1])
+                p = np.exp(log_p)
                 mean = p @ self.grid
                 spread = math.sqrt(float(p @ ((self.grid - mean) ** 2).sum(axis=1)))
                 if spread <= APPROACH_SPREAD:
@@ -187,10 +190,6 @@ class LikelihoodArrival:
         from UAV ``row``'s kept readings."""
         posterior = self.log_posterior(row, here, wind, sensors)
         return float(np.exp(logsumexp(posterior[self.near])))
-
-    def posterior(self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int) -> np.ndarray:
-        """(C,) the posterior over the grid's candidate sources around ``here``."""
-        return np.exp(self.log_posterior(row, here, wind, sensors))
 
     def log_posterior(
         self, row: int, here: np.ndarray, wind: np.ndarray, sensors: int
